@@ -9,8 +9,9 @@ Distances are compared in float64.
 CPU path: per batch element, supports are counting-sorted into cubic cells of side radius. With x
 the fastest-varying cell axis, the cells of one (y, z) row that meet the query's ball are one
 contiguous run of sorted supports, so a query scans at most 9 runs (rows missing the ball skipped).
-One parallel pass fills rows of a guessed width (the cap, when given) and counts neighbours; the few
-rows that overflow an uncapped guess are searched again at the final width.
+One parallel pass fills rows of a guessed width (the cap, when given; else from counts on a sample
+of the queries) and counts neighbours; the few rows that overflow an uncapped guess are searched
+again at the final width. The result may be a column view of a wider buffer.
 """
 from __future__ import annotations
 
@@ -29,8 +30,9 @@ _CELLS_PER_RADIUS = 1
 _MAX_RUNS = (2 * _CELLS_PER_RADIUS + 2) ** 2
 _DENSE_MIN_CELLS = 1 << 21
 _DENSE_CELLS_PER_POINT = 8
-_CHUNK = 256
-_UNCAPPED_WIDTH = 48  # first guess of the row width when uncapped; wider rows are redone
+_CHUNK = 64  # queries per parallel task: small enough to balance 2 threads on coarse levels
+_WIDTH_SAMPLE = 512  # queries counted to guess the row width of an uncapped search
+_WIDTH_MARGIN = 1.25
 
 
 @nb.njit(cache=True)
@@ -354,23 +356,46 @@ def _query_order(queries, supports, ql, sl, perm):
     return np.arange(queries.shape[0], dtype=np.int64)
 
 
+def _width_guess(state, nq):
+    """Row width for an uncapped search: the largest count over a strided sample of the queries,
+    with a margin. A guess that is too small only costs a re-search of the rows beyond it."""
+    step = max(1, -(-nq // _WIDTH_SAMPLE))
+    q, q_elem = state[0], state[1]
+    counts = _count_kernel(np.ascontiguousarray(q[::step]), np.ascontiguousarray(q_elem[::step]), *state[2:])
+    k = int(counts.max()) if counts.shape[0] else 0
+    return max(1, int(np.ceil(k * _WIDTH_MARGIN)) + 8)
+
+
+@nb.njit(parallel=True, cache=True)
+def _widen(out, k, shadow):
+    """Copy (Nq, w) rows into a new (Nq, k) array, k > w, shadow-padded (parallel: for a large
+    result numpy's copy costs as much as the search)."""
+    nq, w = out.shape
+    wide = np.empty((nq, k), np.int64)
+    for i in nb.prange(nq):
+        for j in range(w):
+            wide[i, j] = out[i, j]
+        for j in range(w, k):
+            wide[i, j] = shadow
+    return wide
+
+
 def _radius_neighbors_numba(queries, supports, ql, sl, r, limit):
+    """Returns (Nq, K) int64; it may be a column view of a wider buffer (a copy to trim it would
+    cost a large share of the search)."""
     state, perm = _numba_grid(queries, supports, ql, sl, r)
     nq, ns = queries.shape[0], supports.shape[0]
     qidx = _query_order(queries, supports, ql, sl, perm)
-    width = limit if limit is not None else _UNCAPPED_WIDTH
+    width = limit if limit is not None else _width_guess(state, nq)
     out = np.empty((nq, width), np.int64)
     counts = np.zeros(nq, np.int64)
     _search_kernel(*state, perm, qidx, width, ns, out, counts)
     k = int(counts.max()) if nq else 0
     if limit is not None or k <= width:
-        k = min(k, width)
-        return out if k == width else np.ascontiguousarray(out[:, :k])
-    # uncapped and some neighbourhoods overflowed the first guess: redo only those rows
+        return out[:, :min(k, width)]
+    # uncapped and some neighbourhoods overflowed the guess: redo only those rows
     over = np.flatnonzero(counts > width).astype(np.int64)
-    wide = np.empty((nq, k), np.int64)
-    wide[:, :width] = out
-    wide[:, width:] = ns
+    wide = _widen(out, k, ns)
     _search_kernel(*state, perm, over, k, ns, wide, counts)
     return wide
 

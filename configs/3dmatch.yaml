@@ -26,6 +26,8 @@ loss:
   alpha: 0.25
   gamma: 2.0
   gt_match_radius: 0.15
+  feature_weight: 0.0          # the paper supervises only the final C~
+  feature_temperature: 0.1
 matching:
   tau: 0.7
   num_corr: [250, 500, 1000, 2500, 5000]

@@ -30,6 +30,8 @@ loss:
   alpha: 0.25
   gamma: 2.0
   gt_match_radius: 0.3
+  feature_weight: 1.0          # InfoNCE on backbone superpoints (rgm_scene.loss.feature_loss): see README
+  feature_temperature: 0.1
 matching:
   tau: 0.7
   num_corr: [250, 500, 1000, 2500, 5000]
@@ -53,9 +55,9 @@ train:
   momentum: 0.9
   nesterov: true
   weight_decay: 0.000001
-  milestones: [7, 9]
+  milestones: [22, 27]
   lr_gamma: 0.2
-  epochs: 10
+  epochs: 30
   batch_size: 1
   max_steps_per_epoch: 300   # an "epoch" here is 300 pairs: frequent logs and checkpoints
   grad_clip: null

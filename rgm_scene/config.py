@@ -37,6 +37,10 @@ class LossConfig:
     alpha: float = 0.25
     gamma: float = 2.0
     gt_match_radius: float = 0.15     # metres; mutual nearest superpoints closer than this match
+    # Optional InfoNCE on the backbone superpoint features of the gt matches (0 = off, the paper).
+    # A training aid for small CPU runs: it feeds the backbone a direct signal while Sinkhorn is flat.
+    feature_weight: float = 0.0
+    feature_temperature: float = 0.1
 
 
 @dataclass
@@ -101,6 +105,8 @@ class Config:
         _check(0.0 < self.loss.alpha < 1.0, "loss.alpha", "must be in (0, 1)")
         _check(self.loss.gamma >= 0.0, "loss.gamma", "must be >= 0")
         _check(self.loss.gt_match_radius > 0, "loss.gt_match_radius", "must be > 0")
+        _check(self.loss.feature_weight >= 0.0, "loss.feature_weight", "must be >= 0")
+        _check(self.loss.feature_temperature > 0.0, "loss.feature_temperature", "must be > 0")
         _check(self.head.in_dim == self.backbone.final_feats_dim, "head.in_dim",
                f"must equal backbone.final_feats_dim ({self.backbone.final_feats_dim})")
         _check(self.head.hidden_dim % self.head.num_heads == 0, "head.hidden_dim",

@@ -10,6 +10,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from rgm_scene.config import LossConfig
@@ -137,3 +138,25 @@ def matching_loss(C: torch.Tensor, gt: torch.Tensor, cfg: LossConfig,
     if cfg.type == "ce":
         return focal_loss(C, gt, valid_mask, alpha=0.5, gamma=0.0)
     raise ValueError(f"unknown loss type {cfg.type!r} (expected 'focal' or 'ce')")
+
+
+def feature_loss(src_feats: torch.Tensor, tgt_feats: torch.Tensor, corr, temperature: float = 0.1) -> torch.Tensor:
+    """Symmetric InfoNCE on superpoint features of the ground-truth matches (scalar).
+
+    src_feats (n, D), tgt_feats (m, D) float; corr (K, 2) int [src index, tgt index]; temperature > 0.
+    Cosine similarities / temperature; each matched src node classifies its tgt partner among all m
+    tgt nodes, and vice versa; the mean of the two cross-entropies. No match: 0 (still in the graph).
+    """
+    if src_feats.dim() != 2 or tgt_feats.dim() != 2 or src_feats.shape[1] != tgt_feats.shape[1]:
+        raise ValueError(f"feature_loss needs (n, D) and (m, D) features, got {tuple(src_feats.shape)} "
+                         f"and {tuple(tgt_feats.shape)}")
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    corr = torch.as_tensor(np.asarray(corr), dtype=torch.long, device=src_feats.device).reshape(-1, 2)
+    if len(corr) == 0:
+        return 0.0 * (src_feats.sum() + tgt_feats.sum())
+    x = F.normalize(src_feats, dim=1)
+    y = F.normalize(tgt_feats, dim=1)
+    to_tgt = x[corr[:, 0]] @ y.T / temperature
+    to_src = y[corr[:, 1]] @ x.T / temperature
+    return 0.5 * (F.cross_entropy(to_tgt, corr[:, 1]) + F.cross_entropy(to_src, corr[:, 0]))

@@ -74,6 +74,8 @@ class RGMNetwork(nn.Module):
         src_f, mask_s = pad_nodes(list(feats_split[0::2]))
         tgt_f, mask_t = pad_nodes(list(feats_split[1::2]))
         out = self.head(src_f, tgt_f, mask_s, mask_t)
+        out["src_feats"] = list(feats_split[0::2])   # backbone superpoint features, (n_i, V) each
+        out["tgt_feats"] = list(feats_split[1::2])
         out["src_nodes"] = list(points_split[0::2])
         out["tgt_nodes"] = list(points_split[1::2])
         out["mask_src"], out["mask_tgt"] = mask_s, mask_t

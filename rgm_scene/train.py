@@ -21,7 +21,7 @@ from tqdm import tqdm
 from rgm_scene.checkpoint import load_checkpoint, load_model_weights, save_checkpoint
 from rgm_scene.config import Config, load_config, to_dict
 from rgm_scene.data.threedmatch import PairDataset, load_pair_list
-from rgm_scene.loss import gt_assignment, gt_node_correspondences, matching_loss, pad_assignments
+from rgm_scene.loss import feature_loss, gt_assignment, gt_node_correspondences, matching_loss, pad_assignments
 from rgm_scene.matching import soft2hard
 from rgm_scene.metrics import inlier_ratio
 from rgm_scene.network import RGMNetwork, collate_pairs
@@ -38,17 +38,28 @@ def resolve_device(name: str) -> torch.device:
 
 def batch_targets(out: dict, transforms, radius: float):
     """Ground-truth matrices for a padded batch: (B, n+1, m+1) gt, its valid-entry mask, and the
-    number of node matches per pair. Slack sits last, as in the head's padded C~."""
-    gts, n_matches = [], []
+    per-pair node matches ((K_b, 2) int64 each). Slack sits last, as in the head's padded C~."""
+    gts, corrs = [], []
     for b in range(len(out["src_nodes"])):
         src = out["src_nodes"][b].detach().cpu().numpy()
         tgt = out["tgt_nodes"][b].detach().cpu().numpy()
         corr = gt_node_correspondences(src, tgt, transforms[b], radius)
         gts.append(gt_assignment(corr, len(src), len(tgt)))
-        n_matches.append(len(corr))
+        corrs.append(corr)
     gt, valid = pad_assignments(gts, out["mask_src"].shape[1], out["mask_tgt"].shape[1])
     device = out["C"].device
-    return gt.to(device), valid.to(device), n_matches
+    return gt.to(device), valid.to(device), corrs
+
+
+def total_loss(out: dict, gt, valid, corrs, cfg: Config):
+    """(total, matching loss, feature loss or None): the loss on C~ plus, when
+    cfg.loss.feature_weight > 0, the weighted InfoNCE on backbone superpoints (mean over pairs)."""
+    match = matching_loss(out["C"], gt, cfg.loss, valid_mask=valid)
+    if cfg.loss.feature_weight <= 0:
+        return match, match, None
+    feat = sum(feature_loss(fs, ft, c, cfg.loss.feature_temperature)
+               for fs, ft, c in zip(out["src_feats"], out["tgt_feats"], corrs)) / len(corrs)
+    return match + cfg.loss.feature_weight * feat, match, feat
 
 
 def hard_matches(out: dict, b: int, tau: float):
@@ -126,13 +137,15 @@ def validate(model, dataset, cfg: Config, device) -> dict:
     from rgm_scene.estimators import ransac
 
     model.eval()
-    losses, irs, successes = [], [], []
+    losses, irs, successes, top1 = [], [], [], []
     for idx in range(len(dataset)):
         item = dataset[idx]
         batch = collate_pairs([item], cfg, device)
         out = model(batch)
-        gt, valid, _ = batch_targets(out, batch.transforms, cfg.loss.gt_match_radius)
+        gt, valid, corrs = batch_targets(out, batch.transforms, cfg.loss.gt_match_radius)
         losses.append(float(matching_loss(out["C"], gt, cfg.loss, valid_mask=valid)))
+        if len(corrs[0]):
+            top1.append(feature_top1(out["src_feats"][0], out["tgt_feats"][0], corrs[0]))
         src_c, tgt_c = hard_matches(out, 0, cfg.matching.tau)
         irs.append(inlier_ratio(src_c, tgt_c, batch.transforms[0]))
         if len(src_c) >= 3:
@@ -145,7 +158,17 @@ def validate(model, dataset, cfg: Config, device) -> dict:
     model.train()
     return {"val_loss": float(np.mean(losses)) if losses else math.nan,
             "val_inlier_ratio": float(np.mean(irs)) if irs else math.nan,
-            "val_RR": float(np.mean(successes)) if successes else math.nan}
+            "val_RR": float(np.mean(successes)) if successes else math.nan,
+            "val_feature_top1": float(np.mean(top1)) if top1 else math.nan}
+
+
+def feature_top1(src_feats: torch.Tensor, tgt_feats: torch.Tensor, corr) -> float:
+    """Fraction of gt-matched src superpoints whose cosine-nearest tgt feature is their partner.
+    src_feats (n, D), tgt_feats (m, D); corr (K >= 1, 2) int."""
+    x = torch.nn.functional.normalize(src_feats, dim=1)
+    y = torch.nn.functional.normalize(tgt_feats, dim=1)
+    corr = torch.as_tensor(np.asarray(corr), dtype=torch.long, device=x.device)
+    return float(((x[corr[:, 0]] @ y.T).argmax(1) == corr[:, 1]).float().mean())
 
 
 def registration_success(src: np.ndarray, T_est: np.ndarray, T_gt: np.ndarray, threshold=0.2) -> bool:
@@ -210,14 +233,14 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
             batches = batches[: cfg.train.max_steps_per_epoch]
         first = start_batch if epoch == start_epoch else 0
         t0 = time.time()
-        losses, irs = [], []
+        losses, feat_losses, irs = [], [], []
         bar = tqdm(range(first, len(batches)), desc=f"epoch {epoch}", disable=not progress or rank != 0,
                    leave=False)
         for b in bar:
             batch = collate_pairs([train_set[i] for i in batches[b]], cfg, device)
             out = net(batch)
-            gt, valid, _ = batch_targets(out, batch.transforms, cfg.loss.gt_match_radius)
-            loss = matching_loss(out["C"], gt, cfg.loss, valid_mask=valid)
+            gt, valid, corrs = batch_targets(out, batch.transforms, cfg.loss.gt_match_radius)
+            loss, match_loss, feat_loss = total_loss(out, gt, valid, corrs, cfg)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at epoch {epoch}, step {step}")
             opt.zero_grad(set_to_none=True)
@@ -226,7 +249,9 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
             opt.step()
             step += 1
-            losses.append(float(loss))
+            losses.append(float(match_loss.detach()))
+            if feat_loss is not None:
+                feat_losses.append(float(feat_loss.detach()))
             irs.extend(hard_match_inlier_ratio(out, batch.transforms, cfg.matching.tau))
             bar.set_postfix(loss=f"{losses[-1]:.4f}", ir=f"{np.mean(irs):.3f}")
             if max_steps is not None and step >= max_steps:
@@ -240,6 +265,8 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
         row = {"epoch": epoch, "step": step, "loss": float(np.mean(losses)) if losses else math.nan,
                "inlier_ratio": float(np.mean(irs)) if irs else math.nan,
                "lr": opt.param_groups[0]["lr"], "seconds": round(time.time() - t0, 2)}
+        if feat_losses:
+            row["feature_loss"] = float(np.mean(feat_losses))
         if rank == 0 and len(val_set) > 0:
             row.update(validate(model, val_set, cfg, device))
         history.append(row)

@@ -21,6 +21,7 @@ def test_paper_settings():
     assert cfg.backbone.final_feats_dim == 528
     assert cfg.backbone.num_kernel_points == 15
     assert (cfg.loss.type, cfg.loss.alpha, cfg.loss.gamma) == ("focal", 0.25, 2.0)
+    assert cfg.loss.feature_weight == 0.0  # the paper supervises only the final C~
     assert cfg.head.num_blocks == 2 and cfg.head.num_heads == 4
     assert cfg.matching.test_time_iterations == 2
 
@@ -61,6 +62,10 @@ def test_wrong_type_and_value(tmp_path):
     d = _base()
     d["head"]["in_dim"] = 64
     with pytest.raises(ConfigError, match="head.in_dim"):
+        load_config(_write(tmp_path, d))
+    d = _base()
+    d["loss"]["feature_weight"] = -1.0
+    with pytest.raises(ConfigError, match="loss.feature_weight"):
         load_config(_write(tmp_path, d))
 
 

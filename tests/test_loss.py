@@ -5,7 +5,8 @@ import torch
 import torch.nn.functional as F
 
 from rgm_scene.config import LossConfig
-from rgm_scene.loss import focal_loss, gt_assignment, gt_node_correspondences, matching_loss, pad_assignments
+from rgm_scene.loss import (feature_loss, focal_loss, gt_assignment, gt_node_correspondences, matching_loss,
+                            pad_assignments)
 
 
 def _rot_z(deg):
@@ -130,3 +131,40 @@ def test_matching_loss_rejects_unknown_type_and_shapes():
         matching_loss(C, C, LossConfig(type="l2"))
     with pytest.raises(ValueError, match="gt"):
         focal_loss(C, torch.rand(1, 3, 4))
+
+
+def test_feature_loss_matches_numpy_reference():
+    rng = np.random.default_rng(3)
+    fs = rng.normal(size=(7, 5))
+    ft = rng.normal(size=(6, 5))
+    corr = np.array([[0, 2], [3, 0], [6, 5]])
+    t = 0.2
+
+    def xent(a, b, pairs):  # mean over pairs of -log softmax(cos(a_i, b) / t)[j]
+        a = a / np.linalg.norm(a, axis=1, keepdims=True)
+        b = b / np.linalg.norm(b, axis=1, keepdims=True)
+        out = []
+        for i, j in pairs:
+            s = b @ a[i] / t
+            out.append(np.log(np.exp(s).sum()) - s[j])
+        return np.mean(out)
+
+    ref = 0.5 * (xent(fs, ft, corr) + xent(ft, fs, corr[:, ::-1]))
+    ours = feature_loss(torch.tensor(fs), torch.tensor(ft), corr, temperature=t)
+    assert np.isclose(ours.item(), ref, rtol=1e-10)
+
+
+def test_feature_loss_rewards_matching_features_and_handles_no_match():
+    f = torch.randn(10, 8, requires_grad=True)
+    corr = np.stack([np.arange(10), np.arange(10)], 1)
+    same = feature_loss(f, f.detach().clone(), corr)
+    shuffled = feature_loss(f, f.detach()[torch.randperm(10, generator=torch.Generator().manual_seed(0))], corr)
+    assert same.item() < shuffled.item()
+    empty = feature_loss(f, f, np.zeros((0, 2), np.int64))
+    assert empty.item() == 0.0
+    empty.backward()  # stays in the graph: a pair without matches must not break backward
+    assert f.grad is not None and torch.all(f.grad == 0)
+    with pytest.raises(ValueError, match="temperature"):
+        feature_loss(f, f, corr, temperature=0.0)
+    with pytest.raises(ValueError, match="features"):
+        feature_loss(f, torch.randn(10, 3), corr)

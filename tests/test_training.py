@@ -50,6 +50,8 @@ def test_loss_decreases(tiny_root, tmp_path):
     assert len(res["history"]) == 5 and res["step"] == 15
     assert (tmp_path / "train" / "train_log.jsonl").read_text().count("\n") == 5
     assert "val_RR" in res["history"][-1]
+    assert cfg.loss.feature_weight > 0 and res["history"][-1]["feature_loss"] > 0
+    assert 0.0 <= res["history"][-1]["val_feature_top1"] <= 1.0
 
 
 def _weights(path):

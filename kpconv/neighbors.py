@@ -8,12 +8,15 @@ Distances are compared in float64.
 
 CPU path: per batch element, supports are counting-sorted into cubic cells of side radius. With x
 the fastest-varying cell axis, the cells of one (y, z) row that meet the query's ball are one
-contiguous run of sorted supports, so a query scans at most 9 runs (rows missing the ball skipped).
+contiguous run of sorted supports, so a query scans at most 9 runs of 3 cells (rows missing the
+ball skipped).
 One parallel pass fills rows of a guessed width (the cap, when given; else from counts on a sample
 of the queries) and counts neighbours; the few rows that overflow an uncapped guess are searched
 again at the final width. The result may be a column view of a wider buffer.
 """
 from __future__ import annotations
+
+import math
 
 import numba as nb
 import numpy as np
@@ -25,9 +28,8 @@ try:
 except ImportError:  # pragma: no cover
     torch = None
 
-# Cells per radius: 2 scans less volume but costs more per-row work; 1 measured faster.
-_CELLS_PER_RADIUS = 1
-_MAX_RUNS = (2 * _CELLS_PER_RADIUS + 2) ** 2
+# Cells have side r: _runs relies on it (a ball meets the 3 x 3 x 3 cells around its centre).
+_MAX_RUNS = 9
 _DENSE_MIN_CELLS = 1 << 21
 _DENSE_CELLS_PER_POINT = 8
 _CHUNK = 64  # queries per parallel task: small enough to balance 2 threads on coarse levels
@@ -125,55 +127,60 @@ def _lower_bound(a, lo, hi, v):
 
 
 @nb.njit(cache=True)
-def _run(b, key_a, key_b, s_starts, skeys, dense, cell_off, cell_start):
-    """Sorted-support range [start, end) covering cell keys key_a..key_b of element b."""
-    if dense[b]:
-        off = cell_off[b]
-        return cell_start[off + key_a], cell_start[off + key_b + 1]
-    s = s_starts[b]
-    e = s_starts[b + 1]
-    return _lower_bound(skeys, s, e, key_a), _lower_bound(skeys, s, e, key_b + 1)
-
-
-@nb.njit(cache=True)
 def _runs(qx, qy, qz, b, cell, r2, lo, dims, s_starts, skeys, dense, cell_off, cell_start, runs):
     """Sorted-support runs [start, end) that can hold neighbours of query (qx, qy, qz) in element b.
 
-    Rows of cells along x whose (y, z) box is farther than r are skipped and each row is trimmed to
-    the x-extent of the ball over it, so the scanned volume stays close to the ball's. The small
-    margins only widen the scan; membership is decided by the exact d2 < r2 test.
-    Returns the number of runs written to runs (R, 2).
+    Cells have side r, so the ball meets at most the 3 x 3 rows of cells (along x) around the
+    query's cell, each 3 cells long. A row whose (y, z) box is farther than r is skipped (with a
+    relative margin of 1e-6, so rounding never drops a neighbour); membership is decided later by
+    the exact d2 < r2 test. Per-row x trimming (a sqrt and two floors per row) measured 3x slower
+    than scanning the ~10 % extra candidates. Returns the number of runs written to runs (R, 2).
     """
     if s_starts[b + 1] == s_starts[b]:
         return 0
-    eps = 1e-6 * cell
-    r = np.sqrt(r2)
     nx = dims[b, 0]
     ny = dims[b, 1]
     nz = dims[b, 2]
-    z0 = max(np.int64(np.floor((qz - r) / cell)) - lo[b, 2], 0)
-    z1 = min(np.int64(np.floor((qz + r) / cell)) - lo[b, 2], nz - 1)
-    y0 = max(np.int64(np.floor((qy - r) / cell)) - lo[b, 1], 0)
-    y1 = min(np.int64(np.floor((qy + r) / cell)) - lo[b, 1], ny - 1)
+    # the query's cell, as the supports' cells are computed, and its offset inside it (cell units)
+    fx = qx / cell
+    fy = qy / cell
+    fz = qz / cell
+    # math.floor: np.floor on a scalar measured several times slower inside this hot function
+    cx = math.floor(fx) - lo[b, 0]
+    cy = math.floor(fy) - lo[b, 1]
+    cz = math.floor(fz) - lo[b, 2]
+    oy = fy - math.floor(fy)
+    oz = fz - math.floor(fz)
+    x0 = max(cx - 1, 0)
+    x1 = min(cx + 1, nx - 1)
+    if x0 > x1:
+        return 0
+    skip = r2 / (cell * cell) * (1.0 + 1e-6)
+    is_dense = dense[b]
+    off = cell_off[b]
+    s0 = s_starts[b]
+    s1 = s_starts[b + 1]
     n = 0
-    for z in range(z0, z1 + 1):
-        zlo = (z + lo[b, 2]) * cell
-        dz = max(zlo - qz, qz - (zlo + cell), 0.0)
-        dz = max(dz - eps, 0.0)
-        for y in range(y0, y1 + 1):
-            ylo = (y + lo[b, 1]) * cell
-            dy = max(ylo - qy, qy - (ylo + cell), 0.0)
-            dy = max(dy - eps, 0.0)
-            rem = r2 - dy * dy - dz * dz
-            if rem < 0.0:
+    for dzc in range(-1, 2):
+        z = cz + dzc
+        if z < 0 or z >= nz:
+            continue
+        dz = 0.0 if dzc == 0 else (oz if dzc < 0 else 1.0 - oz)
+        for dyc in range(-1, 2):
+            y = cy + dyc
+            if y < 0 or y >= ny:
                 continue
-            rx = np.sqrt(rem) + eps
-            x0 = max(np.int64(np.floor((qx - rx) / cell)) - lo[b, 0], 0)
-            x1 = min(np.int64(np.floor((qx + rx) / cell)) - lo[b, 0], nx - 1)
-            if x0 > x1:
+            dy = 0.0 if dyc == 0 else (oy if dyc < 0 else 1.0 - oy)
+            if dy * dy + dz * dz >= skip:
                 continue
             row = nx * (y + ny * z)
-            st, en = _run(b, row + x0, row + x1, s_starts, skeys, dense, cell_off, cell_start)
+            # inline, not through _run: the tuple-returning helper measured 3x slower here
+            if is_dense:
+                st = cell_start[off + row + x0]
+                en = cell_start[off + row + x1 + 1]
+            else:
+                st = _lower_bound(skeys, s0, s1, row + x0)
+                en = _lower_bound(skeys, st, s1, row + x1 + 1)
             if en > st:
                 runs[n, 0] = st
                 runs[n, 1] = en
@@ -242,6 +249,25 @@ def _bucket_sort(d2, idx, c, m, r2, d2s, idxs, bins, hist):
 
 
 @nb.njit(cache=True)
+def _scan(runs, nr, spts, perm, qx, qy, qz, r2, d2, idx):
+    """Candidates of runs[:nr] strictly within r: (d2, original index) appended to d2, idx (each at
+    least the total run length long); returns their number. Its own function so that the buffers
+    are plain arguments here: reassigned in the caller's loop, their loads measured 1.7x slower."""
+    c = 0
+    for k in range(nr):
+        # branch-free append: write every candidate, advance only for those inside
+        for u in range(runs[k, 0], runs[k, 1]):
+            dx = spts[u, 0] - qx
+            dy = spts[u, 1] - qy
+            dz = spts[u, 2] - qz
+            dd = dx * dx + dy * dy + dz * dz
+            d2[c] = dd
+            idx[c] = perm[u]
+            c += dd < r2
+    return c
+
+
+@nb.njit(cache=True)
 def _search_chunk(ch, queries, q_elem, s_starts, cell, r2, lo, dims, dense, cell_off, cell_start, skeys, spts,
                   perm, qidx, width, shadow, out, counts):
     """Queries qidx[ch*_CHUNK : (ch+1)*_CHUNK]. Serial on purpose: buffers that grow must not live
@@ -262,32 +288,18 @@ def _search_chunk(ch, queries, q_elem, s_starts, cell, r2, lo, dims, dense, cell
         qz = np.float64(queries[i, 2])
         nr = _runs(qx, qy, qz, q_elem[i], cell, r2, lo, dims, s_starts, skeys, dense, cell_off, cell_start,
                    runs)
-        c = 0
-        if nr > 0:
-            for k in range(nr):
-                st = runs[k, 0]
-                en = runs[k, 1]
-                if c + (en - st) > cap:
-                    cap = max(2 * cap, c + (en - st))
-                    nd = np.empty(cap, np.float64)
-                    ni = np.empty(cap, np.int64)
-                    nd[:c] = d2[:c]
-                    ni[:c] = idx[:c]
-                    d2 = nd
-                    idx = ni
-                    d2s = np.empty(cap, np.float64)
-                    idxs = np.empty(cap, np.int64)
-                    bins = np.empty(cap, np.int64)
-                    hist = np.empty(cap + 1, np.int64)
-                # branch-free append: write every candidate, advance only for those inside
-                for u in range(st, en):
-                    dx = spts[u, 0] - qx
-                    dy = spts[u, 1] - qy
-                    dz = spts[u, 2] - qz
-                    dd = dx * dx + dy * dy + dz * dz
-                    d2[c] = dd
-                    idx[c] = perm[u]
-                    c += dd < r2
+        total = 0
+        for k in range(nr):
+            total += runs[k, 1] - runs[k, 0]
+        if total > cap:
+            cap = max(2 * cap, total)
+            d2 = np.empty(cap, np.float64)
+            idx = np.empty(cap, np.int64)
+            d2s = np.empty(cap, np.float64)
+            idxs = np.empty(cap, np.int64)
+            bins = np.empty(cap, np.int64)
+            hist = np.empty(cap + 1, np.int64)
+        c = _scan(runs, nr, spts, perm, qx, qy, qz, r2, d2, idx)
         counts[i] = c
         m = min(c, width)
         if c == 1:
@@ -332,7 +344,7 @@ def _numba_grid(queries, supports, ql, sl, r):
     s_starts = np.zeros(sl.shape[0] + 1, np.int64)
     np.cumsum(sl, out=s_starts[1:])
     q_elem = np.repeat(np.arange(ql.shape[0], dtype=np.int64), ql)
-    cell = r / _CELLS_PER_RADIUS
+    cell = r
     lo, dims = _grid_extent(s, s_starts, cell)
     ncells_f = dims.astype(np.float64).prod(axis=1)
     if (ncells_f >= 4.0e18).any():

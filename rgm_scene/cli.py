@@ -34,6 +34,9 @@ def benchmark_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-pickle", action="store_true",
                    help="allow .pth fragments (unpickling runs code: only for trusted files)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--replace-stale-cache", action="store_true",
+                   help="remove a cache in --out made by another checkpoint or network setting "
+                        "(and its per-pair results) instead of stopping with an error")
     return p
 
 
@@ -51,7 +54,8 @@ def benchmark_main(argv=None):
     try:
         run_benchmark(a.split, root, a.out, method=a.method, checkpoint=a.checkpoint, tau=a.tau,
                       num_corr=a.num_corr, device=a.device, cfg=cfg, max_pairs=a.max_pairs,
-                      allow_pickle=a.allow_pickle, progress=not a.no_progress)
+                      allow_pickle=a.allow_pickle, progress=not a.no_progress,
+                      replace_stale=a.replace_stale_cache)
     except (ValueError, FileNotFoundError) as exc:
         sys.exit(f"rgm-benchmark: error: {exc}")
 

@@ -16,6 +16,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -370,8 +371,10 @@ def format_table(results: dict, markdown=False) -> str:
 def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoint=None,
                   tau: Optional[float] = None, num_corr: Optional[Sequence[int]] = None,
                   device: str = "auto", cfg: Optional[Config] = None, max_pairs: Optional[int] = None,
-                  allow_pickle: bool = False, progress: bool = True, log=print) -> dict:
-    """Run one split end to end and write results.{json,csv,md} and pairs.jsonl into ``out_dir``."""
+                  allow_pickle: bool = False, progress: bool = True, log=print,
+                  replace_stale: bool = False) -> dict:
+    """Run one split end to end and write results.{json,csv,md} and pairs.jsonl into ``out_dir``.
+    ``replace_stale``: a cache from another checkpoint or network setting is removed, not an error."""
     import torch.distributed as dist
     from rgm_scene.train import _dist_info, _init_distributed, resolve_device
 
@@ -397,7 +400,7 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
         cfg = cfg_ckpt
         tau = cfg.matching.tau if tau is None else float(tau)
         num_corr = list(cfg.matching.num_corr if num_corr is None else num_corr)
-        _check_cache_identity(out_dir, checkpoint, cfg)
+        _check_cache_identity(out_dir, checkpoint, cfg, replace_stale, log)
         t0 = time.perf_counter()
         if any(not cache_path(out_dir, r).is_file() for r in records):
             run_inference(records, data_root, out_dir, model, cfg, dev, stats, allow_pickle,
@@ -435,8 +438,10 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
     return results
 
 
-def _check_cache_identity(out_dir: Path, checkpoint, cfg: Config) -> None:
-    """A cache made with another checkpoint or network setting must not be mixed in."""
+def _check_cache_identity(out_dir: Path, checkpoint, cfg: Config, replace_stale: bool = False,
+                          log=print) -> None:
+    """A cache made with another checkpoint or network setting must not be mixed in: an error, or
+    with ``replace_stale`` the stale cache and the per-pair results derived from it are removed."""
     ident = {"checkpoint_sha256": hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
              "test_time_iterations": cfg.matching.test_time_iterations,
              "pre_alignment_tau": cfg.matching.tau if cfg.matching.test_time_iterations > 1 else None,
@@ -446,8 +451,14 @@ def _check_cache_identity(out_dir: Path, checkpoint, cfg: Config) -> None:
         old = json.loads(path.read_text())
         if old != ident:
             diff = [k for k in ident if old.get(k) != ident[k]]
-            raise ValueError(f"{out_dir} holds a cache made with a different {', '.join(diff)}; "
-                             f"use another --out folder or delete {out_dir / 'cache'}")
-    else:
+            if not replace_stale:
+                raise ValueError(f"{out_dir} holds a cache made with a different {', '.join(diff)}; "
+                                 f"use another --out folder, delete {out_dir / 'cache'} and "
+                                 f"{out_dir / 'pairs.jsonl'}, or pass --replace-stale-cache")
+            log(f"{out_dir}: removing the cache and per-pair results of a different {', '.join(diff)}")
+            # ignore_errors: under torchrun every rank gets here
+            shutil.rmtree(out_dir / "cache", ignore_errors=True)
+            (out_dir / "pairs.jsonl").unlink(missing_ok=True)
+    if not path.is_file():
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(ident, indent=2))

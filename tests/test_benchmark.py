@@ -155,3 +155,22 @@ def test_torchrun_sharded_inference_matches_one_process(setup, tmp_path):
     assert two["stats"]["pairs_inferred"] == (ref["n_pairs_all"] + 1) // 2
     assert len(list((tmp_path / "two" / "cache").rglob("*.npz"))) == ref["n_pairs_all"]
     assert two["per_num_corr"] == json.loads((tmp_path / "one" / "results.json").read_text())["per_num_corr"]
+
+
+def test_cache_of_another_checkpoint_is_refused_or_replaced(setup, tmp_path):
+    root, ckpt, cfg = setup
+    res = _run(setup, tmp_path)
+    n = res["n_pairs_all"]
+    other = tmp_path / "other.pt"
+    state = torch.load(ckpt, weights_only=True)
+    state["model"] = {k: v + 0.01 if v.is_floating_point() else v for k, v in state["model"].items()}
+    torch.save(state, other)
+    kw = dict(checkpoint=other, cfg=cfg, progress=False, log=lambda *_: None)
+    with pytest.raises(ValueError, match="checkpoint_sha256"):
+        run_benchmark(SPLIT, root, tmp_path, **kw)
+    res2 = run_benchmark(SPLIT, root, tmp_path, replace_stale=True, **kw)
+    # the new checkpoint ran on every pair, and no stale per-pair row survived
+    assert res2["stats"]["network_calls"] == 2 * n
+    assert len((tmp_path / "pairs.jsonl").read_text().splitlines()) == 2 * n
+    res3 = run_benchmark(SPLIT, root, tmp_path, **kw)
+    assert res3["stats"]["network_calls"] == 0

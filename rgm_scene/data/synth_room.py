@@ -420,6 +420,7 @@ class Room:
     walk: np.ndarray               # (n, 4, 4) camera-to-world poses of the scan
     kinds: List[str]               # what was placed (for the manifest's statistics)
     room_type: str = ""
+    dark_mesh: Optional[Mesh] = None   # surfaces that mostly return nothing (black, glossy)
 
 
 def _adjacent(wall: Wall, u0: float, u1: float, depth: float, height: float, walls_out: List[Wall],
@@ -568,8 +569,11 @@ def build_room(rng: np.random.Generator, params, n_frames: int) -> Room:
         if p is not None:
             placed.append(p)
 
+    dark: List[Mesh] = []
     for p in placed:
-        meshes.append(p.item.mesh.moved(p.R, p.t))
+        # Some pieces are black or glossy (leather, screens, dark lacquer): the sensor mostly
+        # gets no return from them, one of the big holes in real Kinect scans.
+        (dark if rng.random() < params.p_dark_object else meshes).append(p.item.mesh.moved(p.R, p.t))
         kinds.append(p.item.kind)
         for top in p.item.tops:
             if top[4] < 1.6 and rng.random() < params.p_dress_top:
@@ -596,7 +600,7 @@ def build_room(rng: np.random.Generator, params, n_frames: int) -> Room:
                 meshes.append(p.item.mesh.moved(p.R, p.t))
                 kinds.append(p.item.kind)
     meshes += ceiling_fixtures(rng, poly, H)
-    return Room(poly, H, concat(meshes), walk, kinds, rtype_name)
+    return Room(poly, H, concat(meshes), walk, kinds, rtype_name, concat(dark))
 
 
 def _wall_weights(walls: List[Wall]) -> np.ndarray:

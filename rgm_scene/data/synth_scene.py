@@ -26,25 +26,27 @@ class SynthParams:
     # Scan
     fragments_per_scene: int = 14
     frames_per_fragment: int = 25         # depth frames fused into one fragment
-    width: int = 320                      # depth image pixels (Kinect v1 field of view at any size)
-    height: int = 240
+    # 160 x 120 fuses to the real fragments' density (24k vs 19k points, band 344k vs 246-347k);
+    # 320 x 240 and 640 x 480 give 27k / 28k points at 3x / 6x the time (README, SynthMatch 2)
+    width: int = 160                      # depth image pixels (Kinect v1 field of view at any size)
+    height: int = 120
     # Sensor (Kinect v1-like; noise figures in pixels of the 640 x 480 sensor)
     min_depth: float = 0.5
     max_depth: float = 4.0
     baseline: float = 0.075               # projector to camera
     disparity_noise: float = 0.07         # white disparity noise, px std
     disparity_quantum: float = 0.125      # disparity step, px (Kinect v1: 1/8); 0 = not quantised
-    distortion: float = 0.08              # smooth disparity bias field over the image, px
+    distortion: float = 0.03              # smooth disparity bias field over the image, px
     static_noise: float = 0.03            # disparity error anchored to the surface, px std
-    static_noise_scale: Tuple[float, float] = (0.03, 0.15)   # its wavelengths, metres
+    static_noise_scale: Tuple[float, float] = (0.015, 0.04)  # its wavelengths, metres
     lateral_noise: float = 0.5            # pixel sampling jitter, px std
     grazing_cos: float = 0.2              # returns flatter than this (|cos| of incidence) are lost
     edge_jump: float = 0.04               # a depth step above edge_jump * max(z, 1) is an edge
     edge_dropout: float = 0.7             # chance that a pixel at a depth edge returns nothing
     speckle_dropout: float = 0.01         # random missing pixels
     projector_shadow: bool = True         # no return where the projector cannot see
-    pose_drift_t: float = 0.0005          # fusion pose error: random-walk step per frame, m
-    pose_drift_r_deg: float = 0.02        # ... and degrees
+    pose_drift_t: float = 0.0003          # fusion pose error: random-walk step per frame, m
+    pose_drift_r_deg: float = 0.01        # ... and degrees
     # TSDF fusion and export (3DMatch: 6 mm voxels, truncation 5 voxels, |tsdf| < 0.2, 3 m box)
     tsdf_voxel: float = 0.006
     tsdf_trunc_voxels: float = 5.0
@@ -65,12 +67,14 @@ class SynthParams:
     p_column: float = 0.2
     p_steps: float = 0.1
     wall_fill: Tuple[float, float] = (0.4, 0.9)           # share of each wall's length furnished
-    clutter_per_m2: float = 0.4           # free-standing floor objects tried per square metre
+    clutter_per_m2: float = 0.8           # free-standing floor objects tried per square metre
     p_dress_top: float = 0.7              # chance that a free surface gets small objects
+    p_dark_object: float = 0.12           # chance that a piece of furniture is black / glossy
+    dark_dropout: float = 0.85            # share of returns such a surface loses
     walk_clearance: float = 0.4           # no tall object within this of the camera's walk
     walk_margin: float = 0.5              # the camera keeps this far from the walls
     view_distance: Tuple[float, float] = (1.6, 2.6)      # camera to the wall it looks at
-    gaze_step: Tuple[float, float] = (0.6, 1.3)          # gaze travel along the walls per fragment
+    gaze_step: Tuple[float, float] = (0.35, 0.9)         # gaze travel along the walls per fragment
 
     def validate(self) -> None:
         """Raise ValueError naming the first knob that is out of range."""
@@ -101,7 +105,7 @@ class SynthParams:
              and abs(sum(self.room_shape_weights) - 1) < 1e-9, "room_shape_weights must be 4 weights summing to 1"),
             (0 <= self.wall_fill[0] <= self.wall_fill[1] <= 1, "wall_fill must be (lo, hi) within [0, 1]"),
             (all(0 <= p <= 1 for p in (self.p_adjacent_room, self.p_window, self.p_column, self.p_dress_top,
-                                       self.p_steps)),
+                                       self.p_steps, self.p_dark_object, self.dark_dropout)),
              "probabilities must be in [0, 1]"),
             (self.clutter_per_m2 >= 0 and self.walk_clearance >= 0, "clutter_per_m2 and walk_clearance must be >= 0"),
             (self.walk_margin >= 0, "walk_margin must be >= 0"),
@@ -148,9 +152,13 @@ def generate_scene(seed: int, split: str, index: int, params: SynthParams) -> Sc
     nf = params.frames_per_fragment
     room = build_room(rng, params, params.fragments_per_scene * nf)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(room.mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(room.mesh.triangles.astype(np.uint32)))
-    sensor = DepthSensor(scene, params, rng)
+    ids = []
+    for m in (room.mesh, room.dark_mesh):
+        if m is not None and len(m.triangles):
+            ids.append(scene.add_triangles(o3d.core.Tensor(m.vertices.astype(np.float32)),
+                                           o3d.core.Tensor(m.triangles.astype(np.uint32))))
+    dark_id = ids[1] if len(ids) > 1 else None
+    sensor = DepthSensor(scene, params, rng, dark_id)
     frags, poses, band = [], [], []
     for k in range(params.fragments_per_scene):
         fp = room.walk[k * nf:(k + 1) * nf]

@@ -20,8 +20,9 @@ Kinect v1 error model (Khoshelham & Elberink 2012; Nguyen et al. 2012), per fram
   (``static_noise`` px, wavelengths ``static_noise_scale``), which frame averaging cannot remove,
   drawn afresh for every fragment;
 - missing returns: no hit, out of [min_depth, max_depth], grazing incidence (|cos| < grazing_cos),
-  the infrared projector's shadow (a point the projector, ``baseline`` to the camera's right, cannot
-  see), pixels next to a depth jump (``edge_dropout``), and random speckle (``speckle_dropout``);
+  black or glossy surfaces (``dark_dropout`` of their returns), the infrared projector's shadow (a
+  point the projector, ``baseline`` to the camera's right, cannot see), pixels next to a depth jump
+  (``edge_dropout``), and random speckle (``speckle_dropout``);
 - the poses the fusion uses drift from the true ones by a small random walk (``pose_drift_*``), as
   3DMatch's reconstructed trajectories do, so surfaces seen twice fuse a little thick.
 """
@@ -58,11 +59,14 @@ def smooth_field(rng: np.random.Generator, width: int, height: int, amplitude: f
 
 class DepthSensor:
     """A Kinect-v1-like depth camera looking into a RaycastingScene. ``params`` is a SynthParams
-    (width, height, min_depth, max_depth, disparity_noise, distortion, lateral_noise, baseline,
-    grazing_cos, edge_jump, edge_dropout, speckle_dropout, projector_shadow)."""
+    (width, height, min_depth, max_depth, baseline, disparity_noise, disparity_quantum, distortion,
+    static_noise, static_noise_scale, lateral_noise, grazing_cos, edge_jump, edge_dropout,
+    speckle_dropout, dark_dropout, projector_shadow)."""
 
-    def __init__(self, scene: o3d.t.geometry.RaycastingScene, params, rng: np.random.Generator):
+    def __init__(self, scene: o3d.t.geometry.RaycastingScene, params, rng: np.random.Generator,
+                 dark_id=None):
         self.scene, self.p = scene, params
+        self.dark_id = dark_id   # geometry id of black / glossy surfaces (dark_dropout of returns lost)
         self.K = intrinsics(params.width, params.height)
         u, v = np.meshgrid(np.arange(params.width) + 0.5, np.arange(params.height) + 0.5)
         self.u = ((u.ravel() - self.K[0, 2]) / self.K[0, 0]).astype(np.float32)
@@ -96,7 +100,7 @@ class DepthSensor:
         # Every random draw covers all pixels, so the streams do not depend on what was hit.
         jitter = rng.standard_normal((2, n), dtype=np.float32) * self.jitter_scale
         white = rng.standard_normal(n, dtype=np.float32)
-        coins = rng.random((2, n), dtype=np.float32)   # speckle, edge dropout
+        coins = rng.random((3, n), dtype=np.float32)   # speckle, edge, dark-surface dropout
         R = pose[:3, :3].astype(np.float32)
         t = pose[:3, 3].astype(np.float32)
         rays = np.empty((n, 6), np.float32)
@@ -111,6 +115,8 @@ class DepthSensor:
         d = rays[:, 3:]
         cos = np.abs(np.einsum("ij,ij->i", d, nrm)) / np.sqrt(np.einsum("ij,ij->i", d, d))
         ok &= cos > p.grazing_cos
+        if self.dark_id is not None:
+            ok &= ~((hit["geometry_ids"].numpy() == self.dark_id) & (coins[2] < p.dark_dropout))
         if p.projector_shadow and ok.any():
             # The projector sits ``baseline`` to the camera's right: a point it cannot light
             # returns nothing (the shadow beside every foreground edge of a Kinect image).

@@ -670,7 +670,8 @@ def camera_walk(rng, poly: np.ndarray, H: float, n_frames: int, params) -> np.nd
     """(n_frames, 4, 4) float64 camera-to-world poses (camera x right, y down, z forward).
 
     As an operator scans a room: the gaze runs along the walls at furniture height, ``gaze_step``
-    metres per fragment, and the camera stands ``view_distance`` back from it in the room, drifting
+    metres per fragment and swinging back now and then (``gaze_backtrack``), and the camera stands
+    ``view_distance`` back from it in the room, drifting
     sideways and in height, so the main surfaces are 2-3 m away as in 3DMatch's fragments. Nearby
     fragments overlap a lot, farther ones less (the low-overlap pairs), and a long scan goes round
     the room again and revisits places from other positions."""
@@ -681,7 +682,11 @@ def camera_walk(rng, poly: np.ndarray, H: float, n_frames: int, params) -> np.nd
     # of time), so a scan of many fragments goes round the room more than once.
     travel = params.fragments_per_scene * _u(rng, *params.gaze_step)
     direction = rng.choice([-1.0, 1.0])
-    arc = direction * (travel * s + _smooth(rng, s, 0.3)) + _u(rng, 0, perim)
+    # Operators pan back over what they have just scanned: the gaze swings back by up to
+    # gaze_backtrack metres every few fragments, so fragments a few apart see places again.
+    swings = params.fragments_per_scene / _u(rng, *params.gaze_backtrack_period)
+    back = _u(rng, *params.gaze_backtrack) * np.sin(2 * np.pi * swings * s + _u(rng, 0, 2 * np.pi))
+    arc = direction * (travel * s + back + _smooth(rng, s, 0.3)) + _u(rng, 0, perim)
     wall_pt, inward = _perimeter(poly, arc)
     # Corners turn the normal abruptly; the operator turns smoothly (sigma ~ 0.6 m of gaze path).
     sig = max(1.0, 0.6 / (travel / n_frames))

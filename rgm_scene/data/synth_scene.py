@@ -75,6 +75,8 @@ class SynthParams:
     walk_margin: float = 0.5              # the camera keeps this far from the walls
     view_distance: Tuple[float, float] = (1.6, 2.6)      # camera to the wall it looks at
     gaze_step: Tuple[float, float] = (0.35, 0.9)         # gaze travel along the walls per fragment
+    gaze_backtrack: Tuple[float, float] = (0.0, 1.5)     # amplitude of the gaze's swings back, m
+    gaze_backtrack_period: Tuple[float, float] = (4.0, 8.0)   # their period, fragments
 
     def validate(self) -> None:
         """Raise ValueError naming the first knob that is out of range."""
@@ -111,6 +113,9 @@ class SynthParams:
             (self.walk_margin >= 0, "walk_margin must be >= 0"),
             (0 < self.view_distance[0] <= self.view_distance[1], "view_distance must be (lo, hi), 0 < lo <= hi"),
             (0 < self.gaze_step[0] <= self.gaze_step[1], "gaze_step must be (lo, hi) with 0 < lo <= hi"),
+            (0 <= self.gaze_backtrack[0] <= self.gaze_backtrack[1], "gaze_backtrack must be (lo, hi), 0 <= lo <= hi"),
+            (0 < self.gaze_backtrack_period[0] <= self.gaze_backtrack_period[1],
+             "gaze_backtrack_period must be (lo, hi) with 0 < lo <= hi"),
         ]
         for ok, msg in checks:
             if not ok:

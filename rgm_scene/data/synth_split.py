@@ -27,7 +27,7 @@ from rgm_scene.data.threedmatch import write_gt_info, write_gt_log, write_gt_ove
 
 BENCHMARKS = ("Synth3DMatch", "Synth3DLoMatch")
 HIGH_OVERLAP = 0.30
-DEFAULT_NUM_SCENES = {"train": 112, "val": 8, "test": 10}
+DEFAULT_NUM_SCENES = {"train": 180, "val": 10, "test": 11}
 
 
 def benchmark_of(overlap: float) -> Optional[str]:

@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -131,17 +132,27 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except OSError as exc:
         _fail(str(exc))
 
-    for split in splits:
-        t0 = time.perf_counter()
-        try:
-            entry = generate_split(root, split, args.num_scenes, args.seed, params, workers=workers,
-                                   verbose=not args.quiet)
-        except (OSError, ValueError) as exc:
-            _fail(f"generating the {split} split failed, the earlier one is unchanged: {exc}", code=1)
-        c = entry["counts"]
-        print(f"[{split}] {entry['num_scenes']} scenes, {c['fragments']} fragments, points/fragment "
-              f"{c['points_per_fragment']}, pairs {c['pairs']}, {time.perf_counter() - t0:.1f} s -> {root}",
-              flush=True)
+    # A kill (SIGTERM) unwinds like Ctrl-C, so the temporary folder is removed and the existing
+    # split stays as it was (the previous handler is restored afterwards).
+    try:
+        previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(f"{PROG}: terminated; the existing split is unchanged"))
+    except ValueError:   # not the main thread: no handler
+        previous = None
+    try:
+        for split in splits:
+            t0 = time.perf_counter()
+            try:
+                entry = generate_split(root, split, args.num_scenes, args.seed, params, workers=workers,
+                                       verbose=not args.quiet)
+            except (OSError, ValueError) as exc:
+                _fail(f"generating the {split} split failed, the earlier one is unchanged: {exc}", code=1)
+            c = entry["counts"]
+            print(f"[{split}] {entry['num_scenes']} scenes, {c['fragments']} fragments, points/fragment "
+                  f"{c['points_per_fragment']}, pairs {c['pairs']}, {time.perf_counter() - t0:.1f} s -> {root}",
+                  flush=True)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return 0
 
 

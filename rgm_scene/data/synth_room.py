@@ -708,9 +708,18 @@ def camera_walk(rng, poly: np.ndarray, H: float, n_frames: int, params) -> np.nd
     cam[bad] = target[bad] + inward[bad] * 0.5   # tiny rooms: just inside the gaze point's wall
     z = np.clip(_u(rng, 1.35, 1.65) + _smooth(rng, s, 0.2), LOW_ITEM + 0.25, H - 0.45)
     tz = _u(rng, 0.5, 1.2) + _smooth(rng, s, 0.4)
+    # A hand-held camera shakes: low-pass noise over a few frames on position and aim, so the
+    # frames of one fragment see each surface from slightly different poses, as real runs do.
+    def shake(std, dims):
+        x = _gauss_smooth(rng.standard_normal((n_frames, dims)), 3.0)
+        return x / max(float(np.std(x)), 1e-9) * std
+    cam = cam + shake(params.hand_shake_t, 2)
+    z = z + shake(params.hand_shake_t, 1)[:, 0]
+    aim = shake(np.deg2rad(params.hand_shake_r_deg), 3)
     poses = np.tile(np.eye(4), (n_frames, 1, 1))
-    wobble = _smooth(rng, s, 0.12)
-    roll = _smooth(rng, s, 0.06)
+    wobble = _smooth(rng, s, 0.12) + aim[:, 0]
+    roll = _smooth(rng, s, 0.06) + aim[:, 1]
+    tz = tz + aim[:, 2] * np.linalg.norm(target - cam, axis=1)
     for f in range(n_frames):
         fwd = np.array([target[f, 0] - cam[f, 0], target[f, 1] - cam[f, 1], tz[f] - z[f]])
         fwd /= np.linalg.norm(fwd)

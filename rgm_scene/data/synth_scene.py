@@ -74,6 +74,8 @@ class SynthParams:
     walk_clearance: float = 0.4           # no tall object within this of the camera's walk
     walk_margin: float = 0.5              # the camera keeps this far from the walls
     view_distance: Tuple[float, float] = (1.6, 2.6)      # camera to the wall it looks at
+    hand_shake_t: float = 0.03            # hand-held shake of the camera position, m std
+    hand_shake_r_deg: float = 1.5         # ... and of its aim, degrees std
     gaze_step: Tuple[float, float] = (0.35, 0.9)         # gaze travel along the walls per fragment
     gaze_backtrack: Tuple[float, float] = (0.0, 1.5)     # amplitude of the gaze's swings back, m
     gaze_backtrack_period: Tuple[float, float] = (4.0, 8.0)   # their period, fragments
@@ -111,6 +113,7 @@ class SynthParams:
              "probabilities must be in [0, 1]"),
             (self.clutter_per_m2 >= 0 and self.walk_clearance >= 0, "clutter_per_m2 and walk_clearance must be >= 0"),
             (self.walk_margin >= 0, "walk_margin must be >= 0"),
+            (self.hand_shake_t >= 0 and self.hand_shake_r_deg >= 0, "hand shake must be >= 0"),
             (0 < self.view_distance[0] <= self.view_distance[1], "view_distance must be (lo, hi), 0 < lo <= hi"),
             (0 < self.gaze_step[0] <= self.gaze_step[1], "gaze_step must be (lo, hi) with 0 < lo <= hi"),
             (0 <= self.gaze_backtrack[0] <= self.gaze_backtrack[1], "gaze_backtrack must be (lo, hi), 0 <= lo <= hi"),

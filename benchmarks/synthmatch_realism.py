@@ -18,7 +18,9 @@ Side by side, on the Synth3DMatch / Synth3DLoMatch test pairs and the real pairs
   (official gt.info RMSE < 0.2 m; the synthetic splits count j - i > 1 only, as the official RR).
 
 The acceptance figure is the ratio of FPFH's mean IR on Synth3DMatch to its mean IR on the real
-pairs that belong to 3DMatch (overlap > 30 %), measured in this same run. Writes realism.json,
+pairs that belong to 3DMatch (overlap > 30 %), measured in this same run; since IR grows with
+overlap, the ratio is also given with the synthetic pairs weighed to the official 3DMatch overlap
+histogram. Writes realism.json,
 realism.md and realism.png to --out. Without the real data (no ``<real>/pairs``) the real side is
 skipped with a message and only the synthetic figures are reported.
 """
@@ -254,6 +256,20 @@ def main(argv=None) -> int:
         print(f"[realism] real {r['name']}: IR {100 * row['ir']:.1f} %, RMSE {rmse:.3f} m", flush=True)
     result["pairs"] = rows
     result["summary"] = summary = summarize(rows)
+    if "3DMatch" in ov and "Synth3DMatch" in summary:
+        # Overlap control: IR grows with overlap, so also weigh the synthetic pairs to the official
+        # 3DMatch overlap histogram (0.1 bins from 0.3) and report that mean and its ratio too.
+        edges = np.r_[np.arange(0.3, 0.85, 0.1), 1.01]
+        real_h, _ = np.histogram(ov["3DMatch"], bins=edges)
+        syn = [r for r in rows if r["side"] == "synth" and r["bench"] == "Synth3DMatch"]
+        so = np.array([r["overlap"] for r in syn])
+        sir = np.array([r["ir"] for r in syn])
+        k = np.clip(np.digitize(so, edges) - 1, 0, len(edges) - 2)
+        means = [(real_h[b], sir[k == b].mean()) for b in range(len(edges) - 1) if (k == b).any()]
+        w_ir = sum(h * m for h, m in means) / max(sum(h for h, _ in means), 1)
+        summary["Synth3DMatch"]["ir_mean_overlap_weighted"] = float(w_ir)
+        if "real_3DMatch" in summary:
+            summary["ir_ratio_overlap_weighted"] = float(w_ir / max(summary["real_3DMatch"]["ir_mean"], 1e-12))
     if summary.get("ir_ratio") is not None:
         print(f"[realism] FPFH mean IR: Synth3DMatch {100 * summary['Synth3DMatch']['ir_mean']:.2f} % vs real 3DMatch "
               f"pairs {100 * summary['real_3DMatch']['ir_mean']:.2f} %: ratio {summary['ir_ratio']:.2f} "
@@ -262,6 +278,9 @@ def main(argv=None) -> int:
     (args.out / "realism.json").write_text(json.dumps(result, indent=1))
     (args.out / "realism.md").write_text(markdown(result))
     plot(result, args.out / "realism.png")
+    if "ir_ratio_overlap_weighted" in summary:
+        print(f"[realism] overlap-weighted to official 3DMatch: IR {100 * summary['Synth3DMatch']['ir_mean_overlap_weighted']:.2f} %, "
+              f"ratio {summary['ir_ratio_overlap_weighted']:.2f}", flush=True)
     print(f"[realism] {time.perf_counter() - t_start:.0f} s; wrote {args.out}/realism.json, realism.md, realism.png",
           flush=True)
     return 0
@@ -315,6 +334,9 @@ def markdown(result) -> str:
     if "ir_ratio" in s:
         lines += ["", f"Mean IR ratio Synth3DMatch / real 3DMatch pairs: **{s['ir_ratio']:.2f}** "
                       f"(target: within a factor of 1.5, i.e. 0.67-1.5: {'met' if s['ir_ratio_ok'] else 'not met'})."]
+    if "ir_ratio_overlap_weighted" in s:
+        lines += [f"With the synthetic pairs weighed to the official 3DMatch overlap histogram: IR "
+                  f"{100 * s['Synth3DMatch']['ir_mean_overlap_weighted']:.2f} %, ratio {s['ir_ratio_overlap_weighted']:.2f}."]
     real = [r for r in result["pairs"] if r["side"] == "real"]
     if real:
         lines += ["", "| real pair | benchmark | overlap | IR | official RMSE | success |", "| --- | --- | --- | --- | --- | --- |"]

@@ -2,11 +2,9 @@
 tiny split without the real data (the real side is skipped with a message)."""
 import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from rgm_scene.data import synthmatch as sm
 

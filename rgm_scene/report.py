@@ -2,8 +2,9 @@
 
 A :class:`PairRow` is one registered pair under one setting (method, tau, top-k): its inlier ratio,
 official gt.info RMSE and whether the official RR counts it. :func:`summarise` averages rows per
-scene and overall (scene-averaged, as the published tables, and pair-averaged, both labelled);
-:func:`write_outputs` writes results.json / results.csv / results.md.
+scene and overall (scene-averaged, as the published tables, and pair-averaged, both labelled) and
+puts a seeded percentile bootstrap interval over scenes on the scene-averaged FMR, IR and RR
+(:func:`scene_bootstrap`); :func:`write_outputs` writes results.json / results.csv / results.md.
 """
 from __future__ import annotations
 
@@ -102,10 +103,77 @@ def _mean(values) -> Optional[float]:
     return float(np.mean(values)) if values else None
 
 
-def summarise(rows: Sequence[PairRow]) -> dict:
+# The scene bootstrap's defaults. One fixed seed for every setting: all settings of a run (and all
+# runs over the same scenes) see the same resamples, so their intervals are reproducible and paired.
+BOOTSTRAP_RESAMPLES = 1000
+BOOTSTRAP_SEED = 0
+BOOTSTRAP_LEVEL = 0.95
+SCENE_METRICS = ("FMR", "IR", "RR")
+
+
+def bootstrap_indices(n_scenes: int, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> np.ndarray:
+    """(resamples, n_scenes) int64 scene indices drawn uniformly with replacement. These are the
+    draws of scipy.stats.bootstrap given rng=np.random.default_rng(seed) and one batch, which the
+    tests use as a reference."""
+    return np.random.default_rng(seed).integers(0, n_scenes, (resamples, n_scenes))
+
+
+def resampled_means(values, idx: np.ndarray) -> np.ndarray:
+    """Scene average of each resample. values (S,) per-scene figures, NaN where a scene has none
+    (RR: no counted pair); idx (B, S) indices into values. A NaN scene drops out of its resample's
+    mean, as it drops out of the point estimate; (B,) result, NaN for a resample that drew only
+    NaN scenes."""
+    v = np.asarray(values, dtype=np.float64)
+    has = ~np.isnan(v)
+    sums = np.where(has, v, 0.0)[idx].sum(axis=1)
+    counts = has[idx].sum(axis=1)
+    return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+
+
+def percentile_interval(stats, level: float = BOOTSTRAP_LEVEL) -> Optional[List[float]]:
+    """[lo, hi]: the (1 - level) / 2 and (1 + level) / 2 quantiles (linear interpolation, as
+    np.quantile and scipy.stats.bootstrap's percentile method) of the finite entries of stats (B,)."""
+    s = np.asarray(stats, dtype=np.float64)
+    s = s[~np.isnan(s)]
+    if s.size == 0:
+        return None
+    lo, hi = np.quantile(s, [(1 - level) / 2, (1 + level) / 2])
+    return [float(lo), float(hi)]
+
+
+def scene_bootstrap(per_scene: Dict[str, dict], resamples: int = BOOTSTRAP_RESAMPLES,
+                    seed: int = BOOTSTRAP_SEED, level: float = BOOTSTRAP_LEVEL) -> dict:
+    """Percentile bootstrap over scenes of the scene-averaged FMR, IR and RR of a summary's
+    ``per_scene`` (scene -> {"FMR", "IR", "RR" (None: no counted pair)}, fractions): scenes are
+    drawn with replacement, ``resamples`` times, the same draws for the three metrics, and each
+    metric is averaged over the drawn scenes that have it. Returns ``{"FMR_ci": [lo, hi], "IR_ci",
+    "RR_ci", "bootstrap": {...}}``; an interval is None (n/a) when fewer than two scenes have the
+    metric, because one scene says nothing about the spread between scenes (its every resample is
+    itself, which would read as a zero-width interval)."""
+    names = sorted(per_scene)  # by name: the interval does not depend on the order of the rows
+    idx = bootstrap_indices(len(names), resamples, seed) if names else None
+    values = {key: np.array([np.nan if per_scene[s][key] is None else per_scene[s][key] for s in names],
+                            np.float64) for key in SCENE_METRICS}
+    out: dict = {}
+    resamples_rr = 0
+    for key, v in values.items():
+        means = resampled_means(v, idx) if np.sum(~np.isnan(v)) >= 2 else None
+        out[f"{key}_ci"] = None if means is None else percentile_interval(means, level)
+        if key == "RR" and means is not None:
+            resamples_rr = int(np.sum(~np.isnan(means)))  # those that drew a scene with RR
+    out["bootstrap"] = {"method": "percentile", "unit": "scene", "level": level, "resamples": resamples,
+                        "seed": seed, "n_scenes": len(names),
+                        "n_scenes_RR": int(np.sum(~np.isnan(values["RR"]))), "resamples_RR": resamples_rr}
+    return out
+
+
+def summarise(rows: Sequence[PairRow], resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
+              level: float = BOOTSTRAP_LEVEL) -> dict:
     """FMR, IR, RR (official), RRE/RTE of one setting's rows, per scene (in order of appearance)
     and overall: scene-averaged (``FMR``, ``IR``, ``RR``) and pair-averaged (``*_pair_averaged``).
-    FMR / IR count every pair; RR only 'counted' rows; RRE / RTE average the successes."""
+    FMR / IR count every pair; RR only 'counted' rows; RRE / RTE average the successes.
+    ``FMR_ci``, ``IR_ci``, ``RR_ci`` and ``bootstrap``: the scene-averaged figures' percentile
+    bootstrap interval over scenes (:func:`scene_bootstrap`)."""
     scenes: Dict[str, List[PairRow]] = {}
     for r in rows:
         scenes.setdefault(r.scene, []).append(r)
@@ -122,6 +190,7 @@ def summarise(rows: Sequence[PairRow]) -> dict:
         "FMR": float(np.mean([v["FMR"] for v in per_scene.values()])),
         "IR": float(np.mean([v["IR"] for v in per_scene.values()])),
         "RR": _mean(v["RR"] for v in per_scene.values() if v["RR"] is not None),
+        **scene_bootstrap(per_scene, resamples, seed, level),
         "FMR_pair_averaged": float(np.mean([r.IR > FMR_THRESHOLD for r in rows])),
         "IR_pair_averaged": float(np.mean([r.IR for r in rows])),
         "RR_pair_averaged": _mean(r.success for r in counted),
@@ -147,13 +216,16 @@ def write_outputs(out_dir, results: dict) -> None:
     out_dir = Path(out_dir)
     (out_dir / "results.json").write_text(json.dumps(results, indent=2))
     cols = ["num_corr", "FMR", "IR", "RR", "RR_pair_averaged", "RRE", "RTE", "n_pairs"]
+    # the interval columns go last, so a reader of the older columns by position still works
+    ci_cols = [f"{m}_ci_{end}" for m in SCENE_METRICS for end in ("lo", "hi")]
     with open(out_dir / "results.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["scene"] + cols)
+        w.writerow(["scene"] + cols + ci_cols)
         for k, res in results["per_num_corr"].items():
-            w.writerow(["overall"] + [k] + [res[c] for c in cols[1:]])
+            ci = [("" if res.get(f"{m}_ci") is None else res[f"{m}_ci"][e]) for m in SCENE_METRICS for e in (0, 1)]
+            w.writerow(["overall"] + [k] + [res[c] for c in cols[1:]] + ci)
             for s, v in res["per_scene"].items():
-                w.writerow([s, k, v["FMR"], v["IR"], v["RR"], "", "", "", v["n_pairs_all"]])
+                w.writerow([s, k, v["FMR"], v["IR"], v["RR"], "", "", "", v["n_pairs_all"]] + [""] * len(ci_cols))
     (out_dir / "results.md").write_text(format_table(results, markdown=True))
 
 
@@ -176,6 +248,26 @@ def write_est_logs(out_dir, split: str, records, per_setting: Dict[str, List[Pai
 
 def _pct(v) -> str:
     return "  n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:5.1f}"
+
+
+def pct_ci(summary: dict, key: str) -> str:
+    """``summary[key]`` in percent with its bootstrap interval when there is one: '41.6 [35.0, 48.1]'."""
+    ci = summary.get(f"{key}_ci")
+    text = _pct(summary[key])
+    return text if ci is None else f"{text} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+def interval_note(summaries: Sequence[dict]) -> str:
+    """One sentence on the intervals of these summaries (the bootstrap settings, and why any is n/a)."""
+    boots = [s["bootstrap"] for s in summaries if "bootstrap" in s]
+    if not boots:
+        return "no bootstrap intervals (results written before they existed)"
+    b = boots[0]
+    text = (f"[lo, hi]: {100 * b['level']:.0f} % percentile bootstrap interval over the "
+            f"{b['n_scenes']} scenes ({b['resamples']} resamples, seed {b['seed']})")
+    if any(s.get(f"{m}_ci") is None for s in summaries for m in SCENE_METRICS if s.get(m) is not None):
+        text += "; none where fewer than 2 scenes have the figure (RR: scenes with a counted pair)"
+    return text
 
 
 def _lay_out(title: str, head: List[str], rows: List[List[str]], markdown: bool) -> List[str]:
@@ -201,10 +293,11 @@ def format_table(results: dict, markdown: bool = False) -> str:
     title = (f"{results['method'].upper()} on {results['split']} (tau={results['tau']}): official RR "
              f"(gt.info RMSE <= 0.2 m, pairs with j-i>1); FMR/IR on all {results['n_pairs_all']} pairs; "
              f"FMR/IR scene-averaged; RRE/RTE over successful pairs")
-    rows = [[k, _pct(r["FMR"]), _pct(r["IR"]), _pct(r["RR"]), _pct(r["RR_pair_averaged"]), _deg(r["RRE"]),
+    rows = [[k, pct_ci(r, "FMR"), pct_ci(r, "IR"), pct_ci(r, "RR"), _pct(r["RR_pair_averaged"]), _deg(r["RRE"]),
              _cm(r["RTE"]), str(r["n_pairs"])] for k, r in results["per_num_corr"].items()]
     lines = _lay_out(title, head, rows, markdown)
     sep = "\n" if markdown else ""
+    lines.append(sep + interval_note(list(results["per_num_corr"].values())))
     zero = next(iter(results["per_num_corr"].values()))["zero_information_pairs"]
     if zero:
         lines.append(f"{sep}Excluded from RR (all-zero gt.info matrix): "
@@ -221,11 +314,11 @@ def format_scene_table(summary: dict, title: str, markdown: bool = True) -> str:
     rows = [[s, str(v["n_pairs_all"]), _pct(v["FMR"]), _pct(v["IR"]), _pct(v["RR"])]
             for s, v in summary["per_scene"].items()]
     rows.append([f"scene-averaged ({len(summary['per_scene'])} scenes)", str(summary["n_pairs_all"]),
-                 _pct(summary["FMR"]), _pct(summary["IR"]), _pct(summary["RR"])])
+                 pct_ci(summary, "FMR"), pct_ci(summary, "IR"), pct_ci(summary, "RR")])
     rows.append(["pair-averaged", str(summary["n_pairs_all"]), _pct(summary["FMR_pair_averaged"]),
                  _pct(summary["IR_pair_averaged"]), _pct(summary["RR_pair_averaged"])])
     lines = _lay_out(title, head, rows, markdown)
     lines.append(("\n" if markdown else "") + f"RRE {_deg(summary['RRE'])} deg, RTE {_cm(summary['RTE'])} cm "
                  f"over the {summary['n_pairs']} RR pairs' successes; correspondence-RMSE RR (pair-averaged) "
-                 f"{_pct(summary['RR_corr_pair_averaged'])} %")
+                 f"{_pct(summary['RR_corr_pair_averaged'])} %; {interval_note([summary])}")
     return "\n".join(lines) + "\n"

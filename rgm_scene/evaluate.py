@@ -28,12 +28,13 @@ from rgm_scene.config import Config
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_benchmark, load_fragment, voxelize
 from rgm_scene.pipeline import PairOutput, estimate, infer, match
 from rgm_scene.protocol import METHODS, SPLITS
-from rgm_scene.report import (PairRow, RowKey, format_table, score_pair, summarise, timing_summary, write_est_logs,
-                              write_outputs)
+from rgm_scene.report import (SUMMARY_VERSION, PairRow, RowKey, format_table, score_pair, summarise, timing_summary,
+                              write_est_logs, write_outputs)
 
 
 CACHE_FORMAT = 2      # PairOutput.to_npz's layout; an older cache is stale
 RESULTS_VERSION = 2   # bump with any code change that alters a per-pair number: old rows become stale
+# (results.json's summary layout has its own report.SUMMARY_VERSION: summaries are never reused)
 
 
 @dataclass
@@ -424,7 +425,8 @@ def _results(split, method, tau, checkpoint, run: BenchmarkRun, per_setting) -> 
         # A whole pair = data + network (once) + Soft2Hard + RANSAC for one num-corr setting.
         timing["total_one_num_corr"] = sum(timing.get(k, 0.0) for k in ("data", "network", "soft2hard", "ransac"))
     m = run.cfg.matching
-    return {"split": split, "method": method, "tau": tau, "benchmark_root": str(run.benchmark_root),
+    return {"summary_version": SUMMARY_VERSION, "split": split, "method": method, "tau": tau,
+            "benchmark_root": str(run.benchmark_root),
             "fragments_root": str(run.fragments_root),
             "checkpoint": None if checkpoint is None else str(checkpoint),
             "n_pairs_all": len(run.records),

@@ -22,6 +22,12 @@ from rgm_scene.metrics import inlier_ratio, official_rmse, rr_eligibility
 from rgm_scene.protocol import FMR_THRESHOLD, RR_THRESHOLD
 
 
+# The layout of a summary (results.json's per_num_corr entries). Apart from RESULTS_VERSION in
+# evaluate.py, which marks per-pair rows and caches stale: a summary is recomputed from the rows on
+# every run, so a layout change needs no rerun. 2: FMR_ci / IR_ci / RR_ci and bootstrap.
+SUMMARY_VERSION = 2
+
+
 class RowKey(NamedTuple):
     """What identifies a per-pair row in pairs.jsonl (num_corr as text: a count or 'all')."""
     scene: str

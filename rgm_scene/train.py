@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from rgm_scene.checkpoint import load_checkpoint, load_model_weights, save_checkpoint
+from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint, load_model_weights, save_checkpoint
 from rgm_scene.config import Config, MatchingConfig, to_dict
 from rgm_scene.data.threedmatch import PairDataset, load_pair_list
 from rgm_scene.loss import (feature_loss, gt_assignment, gt_ignored_pairs, gt_node_correspondences, matching_loss,
@@ -174,6 +174,31 @@ class TrainState:
                 "history": self.history, "epoch_partial": self.partial}
 
 
+# Config keys a resumed run may change, because the steps it replays and the figures it logs stay
+# the same: more epochs extend the schedule, the device and the worker count (tested) only move the
+# same run, and a moved out dir is the same run. Any other change would mix two runs in one folder.
+RESUME_MAY_CHANGE = ("train.epochs", "train.device", "train.num_workers", "train.out_dir")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def resume_config_changes(ckpt: dict, cfg: Config, path="checkpoint") -> List[str]:
+    """'key: stored -> new' for every config key, outside RESUME_MAY_CHANGE, on which ``cfg``
+    differs from the config stored in a training checkpoint (with its legacy keys filled in)."""
+    old = _flat(to_dict(config_from_checkpoint(ckpt, path)))
+    new = _flat(to_dict(cfg))
+    return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new))
+            if k not in RESUME_MAY_CHANGE and old.get(k) != new.get(k)]
+
+
 def start_state(cfg: Config, resume: bool, log: Callable[[str], None]) -> TrainState:
     """Seeded model and optimiser on this rank's device, restored from <out_dir>/last.pt on resume."""
     device = init_distributed(resolve_device(cfg.train.device))
@@ -189,6 +214,11 @@ def start_state(cfg: Config, resume: bool, log: Callable[[str], None]) -> TrainS
     ckpt_path = Path(cfg.train.out_dir) / "last.pt"
     if resume and ckpt_path.is_file():
         ckpt = load_checkpoint(ckpt_path, map_location=device)
+        changes = resume_config_changes(ckpt, cfg, ckpt_path)
+        if changes:
+            raise ValueError(f"{ckpt_path} was trained with another config ({'; '.join(changes)}); resume it "
+                             f"with the config it was trained with, pass --overwrite to start afresh, or "
+                             f"choose another --out-dir")
         load_model_weights(model, ckpt, ckpt_path)
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
@@ -340,7 +370,9 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
           log: Callable[[str], None] = print, progress: bool = True, overwrite: bool = False) -> dict:
     """Train from ``cfg``; returns the per-epoch history, the step count, the checkpoint path and the
     final TrainState. Checkpoints (last.pt) and train_log.jsonl go to ``cfg.train.out_dir``; an out
-    dir holding an earlier run needs ``resume`` or ``overwrite``."""
+    dir holding an earlier run needs ``resume`` or ``overwrite``, and ``resume`` refuses a run
+    trained with another config (keys outside RESUME_MAY_CHANGE). Resuming a finished run (every
+    epoch done, or ``max_steps`` reached) trains nothing and returns its stored history."""
     if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
     out_dir = Path(cfg.train.out_dir)

@@ -122,3 +122,26 @@ def test_worker_count_does_not_change_training(tiny_root, tmp_path):
         weights[n] = res["state"].model.state_dict()
     for k in weights[0]:
         assert torch.equal(weights[0][k], weights[1][k]), k
+
+
+def test_resume_continues_a_finished_run_and_refuses_another_config(tiny_root, tmp_path):
+    quiet = dict(progress=False, log=lambda *_: None)
+    cfg = load_config(tiny_config_file(tmp_path, tiny_root, train={"epochs": 1, "max_steps_per_epoch": 1}))
+    train(cfg, **quiet)
+    ckpt = tmp_path / "train" / "last.pt"
+    before = ckpt.read_bytes()
+    # a finished run resumed with the same config trains nothing and keeps its history
+    res = train(cfg, resume=True, **quiet)
+    assert res["step"] == 1 and len(res["history"]) == 1 and ckpt.read_bytes() == before
+    # another loss is another run: refused, the checkpoint untouched
+    ce = load_config(tiny_config_file(tmp_path, tiny_root, loss={"type": "ce", "alpha": 0.5, "gamma": 0.0},
+                                      train={"epochs": 1, "max_steps_per_epoch": 1}))
+    with pytest.raises(ValueError, match=r"another config \(loss.alpha: 0.25 -> 0.5; loss.gamma: 2.0 -> 0.0; "
+                                         r"loss.type: 'focal' -> 'ce'\)"):
+        train(ce, resume=True, **quiet)
+    assert ckpt.read_bytes() == before
+    # more epochs (or another device / worker count) continue the same run
+    longer = load_config(tiny_config_file(tmp_path, tiny_root, train={"epochs": 2, "max_steps_per_epoch": 1}))
+    res = train(longer, resume=True, **quiet)
+    assert res["step"] == 2 and [r["epoch"] for r in res["history"]] == [0, 1]
+    assert (tmp_path / "train" / "train_log.jsonl").read_text().count("\n") == 2

@@ -231,8 +231,41 @@ def upgrade_legacy(data: dict) -> dict:
     return out
 
 
+def _merge(base: dict, overrides: dict) -> None:
+    """Write ``overrides`` into ``base`` key by key, into nested mappings too (data.augment)."""
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value
+
+
+def parse_overrides(items) -> dict:
+    """``section.key=value`` strings (``data.augment.noise_std=0`` for a nested key) as a
+    load_config overrides dict; each value is read as YAML, as the config file is (0.3, ot, true,
+    null, [1, 2]), and typed and checked by load_config like the file's own values."""
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or len(parts) < 2 or not all(parts):
+            raise ConfigError(f"override {item!r}: expected section.key=value, e.g. loss.ignore_radius=0.15")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"override {item!r}: the value is not valid YAML ({exc})") from None
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r}: {part} is set to a value by another override")
+        node[parts[-1]] = value
+    return out
+
+
 def load_config(path, overrides: Optional[dict] = None) -> Config:
-    """Read a YAML file into a validated :class:`Config`; every section and key must be present."""
+    """Read a YAML file into a validated :class:`Config`; every section and key must be present.
+    ``overrides`` ({section: {key: value}}, nested for nested sections) replace the file's values."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
@@ -242,8 +275,7 @@ def load_config(path, overrides: Optional[dict] = None) -> Config:
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from exc
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a mapping at the top level")
-    for section, values in (overrides or {}).items():
-        data.setdefault(section, {}).update(values)
+    _merge(data, overrides or {})
     try:
         return from_dict(Config, data, require_all=True).validate()
     except ConfigError as exc:

@@ -98,3 +98,23 @@ def test_new_keys_are_validated(tmp_path, section, key, value):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "nope.yaml")
+
+
+def test_overrides_from_section_key_value(tmp_path):
+    from rgm_scene.config import parse_overrides
+
+    path = _write(tmp_path, _base())
+    sets = parse_overrides(["loss.ignore_radius=0", "head.sinkhorn_slack=ot", "data.augment.noise_std=0.01",
+                            "matching.num_corr=[100, 200]", "train.grad_clip=null"])
+    assert sets == {"loss": {"ignore_radius": 0}, "head": {"sinkhorn_slack": "ot"},
+                    "data": {"augment": {"noise_std": 0.01}}, "matching": {"num_corr": [100, 200]},
+                    "train": {"grad_clip": None}}
+    cfg = load_config(path, sets)
+    assert cfg.loss.ignore_radius == 0.0 and isinstance(cfg.loss.ignore_radius, float)
+    assert cfg.head.sinkhorn_slack == "ot" and cfg.matching.num_corr == [100, 200] and cfg.train.grad_clip is None
+    # a nested override keeps the section's other keys
+    assert cfg.data.augment.noise_std == 0.01 and cfg.data.augment.rotation_deg == _base()["data"]["augment"]["rotation_deg"]
+    for bad, message in (("loss.ignore_radiu=0", "loss.ignore_radiu"), ("loss.ignore_radius=far", "must be a number"),
+                         ("ignore_radius=0", "section.key=value"), ("loss.gamma", "section.key=value")):
+        with pytest.raises(ConfigError, match=message):
+            load_config(path, parse_overrides([bad]))

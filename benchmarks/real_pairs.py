@@ -14,16 +14,104 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, List, Optional, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-from rgm_scene.data.threedmatch import load_benchmark
+from rgm_scene.data.threedmatch import PairRecord, load_benchmark
 from rgm_scene.fpfh import register_fpfh
 from rgm_scene.metrics import correspondence_rmse, inlier_ratio
 from rgm_scene.paths import default_checkpoint, shared_3dmatch
-from rgm_scene.report import format_scene_table, score_pair, summarise
+from rgm_scene.report import PairRow, format_scene_table, score_pair, summarise
+
+CORR_RADIUS = 0.0375  # metres: ground-truth correspondence radius of the correspondence RMSE
+
+# register(src (N, 3), tgt (M, 3), seed) -> (T (4, 4) src -> tgt or None, src_corr (K, 3), tgt_corr (K, 3), seconds)
+Register = Callable[[np.ndarray, np.ndarray, int], tuple]
+
+
+@dataclass
+class RealPair:
+    """One sample pair as its files hold it: src (N, 3) and tgt (M, 3) metres, T_gt (4, 4) mapping
+    src into tgt in those frames, D (4, 4) with gt.txt = D @ gt.log (the identity except for the
+    displaced 3DSmoothNet pair), rec: its gt.log / gt.info record."""
+    name: str
+    src: np.ndarray
+    tgt: np.ndarray
+    T_gt: np.ndarray
+    D: np.ndarray
+    rec: PairRecord
+
+
+def load_real_pairs(root: Path) -> List[RealPair]:
+    """The pairs of <root>/pairs (sorted by folder) with their records from <root>/benchmarks;
+    FileNotFoundError naming the folder when the data is absent."""
+    pairs_dir = Path(root) / "pairs"
+    if not pairs_dir.is_dir():
+        raise FileNotFoundError(f"real pairs not found at {pairs_dir} (set --root or RGM_SHARED_3DMATCH)")
+    records = {}
+    for split in ("3DMatch", "3DLoMatch"):
+        for r in load_benchmark(Path(root) / "benchmarks", split):
+            records[(split, r.scene, r.i, r.j)] = r
+    pairs = []
+    for d in sorted(p for p in pairs_dir.iterdir() if (p / "info.json").is_file()):
+        info = json.loads((d / "info.json").read_text())
+        i, j = info["gt_log_entry"]
+        # The 3DSmoothNet pair's tgt was displaced after publication: gt.txt = D @ gt.log, so an
+        # estimate maps back to the gt.log frame through inv(D).
+        disp_path = d / "T_displacement.txt"
+        pairs.append(RealPair(d.name, np.load(d / "src.npy"), np.load(d / "tgt.npy"), np.loadtxt(d / "gt.txt"),
+                              np.loadtxt(disp_path) if disp_path.is_file() else np.eye(4),
+                              records[(info["benchmark"], info["scene"], i, j)]))
+    return pairs
+
+
+def fpfh_registerer(voxel_size: float, max_iteration: int, mutual: bool = True, confidence: float = 0.999) -> Register:
+    """FPFH + RANSAC as a register function (voxel metres)."""
+    def register(src, tgt, seed):
+        res = register_fpfh(src, tgt, voxel_size=voxel_size, seed=seed, max_iteration=max_iteration,
+                            mutual_filter=mutual, confidence=confidence)
+        return res["transform"], res["src_corr"], res["tgt_corr"], res["seconds"]
+    return register
+
+
+def rgm_registerer(checkpoint, device="auto") -> Register:
+    """RGM (the checkpoint's config: voxel, tau, test-time passes, RANSAC) as a register function."""
+    from rgm_scene.checkpoint import load_model
+    from rgm_scene.pipeline import register as rgm_register
+
+    model, cfg, dev = load_model(checkpoint, device)
+
+    def register(src, tgt, seed):
+        t0 = time.perf_counter()
+        reg = rgm_register(model, src, tgt, cfg, dev, seed=seed)
+        return reg.transform, reg.correspondences.src, reg.correspondences.tgt, time.perf_counter() - t0
+    return register
+
+
+def score_real_pairs(pairs: Sequence[RealPair], register: Register, method: str, seeds: Sequence[int] = (0,),
+                     corr_radius: float = CORR_RADIUS, log: Optional[Callable[[str], None]] = None,
+                     progress: bool = True) -> List[PairRow]:
+    """One row per pair and seed, its scene the pair's name (the summary's "scenes" are pairs):
+    official RR against gt.log / gt.info, IR in the files' frames, correspondence RMSE (metres)."""
+    rows = []
+    for p in tqdm(pairs, desc="real pairs", disable=not progress):
+        for seed in seeds:
+            T, src_c, tgt_c, seconds = register(p.src, p.tgt, seed)
+            corr_rmse = correspondence_rmse(p.src, p.tgt, np.eye(4) if T is None else T, p.T_gt, corr_radius)
+            T_log = None if T is None else np.linalg.inv(p.D) @ T
+            row = score_pair(p.rec, method, None, "all", T_log, src_c, tgt_c, {"total": seconds}, corr_rmse)
+            row.IR = inlier_ratio(src_c, tgt_c, p.T_gt)  # the correspondences live in the files' frames
+            row.scene = p.name
+            rows.append(row)
+            if log:
+                log(f"{p.name:34s} seed {seed}: RRE {_f(row.RRE, '7.2f')} deg  RTE {_f(row.RTE, '.3f')} m  "
+                    f"official RMSE {_f(row.rmse, '.3f')} m ({row.rr})  corr RMSE {corr_rmse:.3f} m  "
+                    f"IR {row.IR:.3f}  {row.n_corr} corr  {seconds:.1f} s")
+    return rows
 
 
 def main(argv=None) -> int:
@@ -38,60 +126,21 @@ def main(argv=None) -> int:
     ap.add_argument("--confidence", type=float, default=0.999)
     ap.add_argument("--no-mutual", action="store_true")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--corr-radius", type=float, default=0.0375,
+    ap.add_argument("--corr-radius", type=float, default=CORR_RADIUS,
                     help="ground-truth correspondence radius of the correspondence RMSE (metres)")
     ap.add_argument("--json", type=Path, default=None, help="write per-pair rows here")
     args = ap.parse_args(argv)
 
-    pairs_dir = args.root / "pairs"
-    if not pairs_dir.is_dir():
-        print(f"real pairs not found at {pairs_dir} (set --root or RGM_SHARED_3DMATCH)", file=sys.stderr)
+    try:
+        pairs = load_real_pairs(args.root)
+    except FileNotFoundError as exc:
+        print(exc, file=sys.stderr)
         return 2
-    records = {}
-    for split in ("3DMatch", "3DLoMatch"):
-        for r in load_benchmark(args.root / "benchmarks", split):
-            records[(split, r.scene, r.i, r.j)] = r
-
     if args.method == "rgm":
-        from rgm_scene.checkpoint import load_model
-        from rgm_scene.pipeline import register as rgm_register
-        model, cfg, dev = load_model(args.checkpoint, args.device)
-
-    def register(src, tgt, seed):
-        """(T (4, 4) or None, src_corr (K, 3), tgt_corr (K, 3), seconds)."""
-        t0 = time.perf_counter()
-        if args.method == "fpfh":
-            res = register_fpfh(src, tgt, voxel_size=args.voxel_size, seed=seed,
-                                max_iteration=args.max_iteration, mutual_filter=not args.no_mutual,
-                                confidence=args.confidence)
-            return res["transform"], res["src_corr"], res["tgt_corr"], res["seconds"]
-        reg = rgm_register(model, src, tgt, cfg, dev, seed=seed)
-        return reg.transform, reg.correspondences.src, reg.correspondences.tgt, time.perf_counter() - t0
-
-    rows = []
-    dirs = sorted(p for p in pairs_dir.iterdir() if (p / "info.json").is_file())
-    for d in tqdm(dirs, desc="real pairs"):
-        info = json.loads((d / "info.json").read_text())
-        src = np.load(d / "src.npy")
-        tgt = np.load(d / "tgt.npy")
-        T_gt = np.loadtxt(d / "gt.txt")
-        i, j = info["gt_log_entry"]
-        rec = records[(info["benchmark"], info["scene"], i, j)]
-        # The 3DSmoothNet pair's tgt was displaced after publication: gt.txt = D @ gt.log, so an
-        # estimate maps back to the gt.log frame through inv(D).
-        disp_path = d / "T_displacement.txt"
-        D = np.loadtxt(disp_path) if disp_path.is_file() else np.eye(4)
-        for seed in args.seeds:
-            T, src_c, tgt_c, seconds = register(src, tgt, seed)
-            corr_rmse = correspondence_rmse(src, tgt, np.eye(4) if T is None else T, T_gt, args.corr_radius)
-            T_log = None if T is None else np.linalg.inv(D) @ T
-            row = score_pair(rec, args.method, None, "all", T_log, src_c, tgt_c, {"total": seconds}, corr_rmse)
-            row.IR = inlier_ratio(src_c, tgt_c, T_gt)  # the correspondences live in the files' frames
-            row.scene = d.name
-            rows.append(row)
-            tqdm.write(f"{d.name:34s} seed {seed}: RRE {_f(row.RRE, '7.2f')} deg  RTE {_f(row.RTE, '.3f')} m  "
-                       f"official RMSE {_f(row.rmse, '.3f')} m ({row.rr})  corr RMSE {corr_rmse:.3f} m  "
-                       f"IR {row.IR:.3f}  {row.n_corr} corr  {seconds:.1f} s")
+        register = rgm_registerer(args.checkpoint, args.device)
+    else:
+        register = fpfh_registerer(args.voxel_size, args.max_iteration, not args.no_mutual, args.confidence)
+    rows = score_real_pairs(pairs, register, args.method, args.seeds, args.corr_radius, log=tqdm.write)
     summary = summarise(rows)
     setting = (f"method {args.method}" + (f" ({args.checkpoint})" if args.method == "rgm" else
                f", voxel {args.voxel_size} m, max_iteration {args.max_iteration}, confidence "

@@ -263,16 +263,19 @@ def pct_ci(summary: dict, key: str) -> str:
     return text if ci is None else f"{text} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
 
 
-def interval_note(summaries: Sequence[dict]) -> str:
-    """One sentence on the intervals of these summaries (the bootstrap settings, and why any is n/a)."""
+def interval_note(summaries: Sequence[dict], unit: str = "scenes") -> str:
+    """One sentence on the intervals of these summaries (the bootstrap settings, and why any is n/a);
+    ``unit`` names what the summaries' scenes are (the real-pair summaries have one per pair)."""
     boots = [s["bootstrap"] for s in summaries if "bootstrap" in s]
     if not boots:
         return "no bootstrap intervals (results written before they existed)"
     b = boots[0]
-    text = (f"[lo, hi]: {100 * b['level']:.0f} % percentile bootstrap interval over the "
-            f"{b['n_scenes']} scenes ({b['resamples']} resamples, seed {b['seed']})")
+    counts = sorted({c["n_scenes"] for c in boots})
+    over = f"the {counts[0]} {unit}" if len(counts) == 1 else f"each split's {unit} ({'/'.join(map(str, counts))})"
+    text = (f"[lo, hi]: {100 * b['level']:.0f} % percentile bootstrap interval over {over} "
+            f"({b['resamples']} resamples, seed {b['seed']})")
     if any(s.get(f"{m}_ci") is None for s in summaries for m in SCENE_METRICS if s.get(m) is not None):
-        text += "; none where fewer than 2 scenes have the figure (RR: scenes with a counted pair)"
+        text += f"; none where fewer than 2 {unit} have the figure (RR: {unit} with a counted pair)"
     return text
 
 

@@ -1,0 +1,124 @@
+"""benchmarks/ablate_loss.py and ablate_tau.py on the tiny SynthMatch data: arms, overrides, resume,
+the refusal of another config, the real pairs (skipped with a reason when absent) and the intervals."""
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from harness_utils import tiny_config_file
+from rgm_scene.checkpoint import load_checkpoint
+from rgm_scene.config import ConfigError
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # its dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_ablate_loss_arms():
+    mod = _load("ablate_loss")
+    assert mod.arm_overrides("ce") == {"loss": {"type": "ce", "alpha": 0.5, "gamma": 0.0}}
+    assert mod.arm_overrides("ot") == {"loss": {"type": "focal", "alpha": 0.25, "gamma": 2.0},
+                                       "head": {"sinkhorn_slack": "ot"}}
+    assert mod.arm_overrides("focal-ir0.15")["loss"] == {"type": "focal", "alpha": 0.25, "gamma": 2.0,
+                                                         "ignore_radius": 0.15}
+    assert mod.arm_overrides("ce-ir0")["loss"]["ignore_radius"] == 0.0
+    for bad in ("sgd", "focal-ir", "focal-0.1", "focal-ir-1"):
+        with pytest.raises(ValueError, match="unknown arm"):
+            mod.arm_overrides(bad)
+
+
+def test_ablate_loss_tiny_run(tiny_setup, tmp_path, capsys):
+    root, _, _ = tiny_setup
+    cfg = tiny_config_file(tmp_path, root, train={"epochs": 1, "max_steps_per_epoch": 1})
+    mod = _load("ablate_loss")
+    out = tmp_path / "out"
+    args = ["--config", str(cfg), "--out", str(out), "--arms", "ot", "focal-ir0", "--max-steps", "1",
+            "--max-pairs", "1", "--num-corr", "50", "--real-root", str(tmp_path / "no_shared")]
+    assert mod.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "real 3DMatch pairs skipped: real pairs not found at" in printed
+    res = json.loads((out / "ablate_loss.json").read_text())
+    assert list(res["arms"]) == ["ot", "focal-ir0"]
+    stored = {a: load_checkpoint(out / f"train_{a}" / "last.pt")["config"] for a in res["arms"]}
+    assert stored["ot"]["head"]["sinkhorn_slack"] == "ot" and stored["ot"]["loss"]["ignore_radius"] == 0.3
+    assert stored["focal-ir0"]["head"]["sinkhorn_slack"] == "rpm" and stored["focal-ir0"]["loss"]["ignore_radius"] == 0.0
+    for arm in res["arms"].values():
+        assert arm["step"] == 1 and arm["val"]["epoch"] == 0 and 0.0 <= arm["val"]["val_RR"] <= 1.0
+        assert set(arm["test"]) == {"Synth3DMatch", "Synth3DLoMatch"}
+        for split in arm["test"].values():
+            assert "FMR_ci" in split["50"] and split["50"]["bootstrap"]["resamples"] == 1000
+        assert "skipped" in arm["real_pairs"]
+    table = (out / "ablate_loss.md").read_text()
+    assert "| ot | 0 | 1 |" in table and "| focal-ir0 | Synth3DLoMatch | 50 |" in table
+    assert "bootstrap interval over the 1 scenes" in table and table in printed
+
+    # the same arguments again: every arm is finished, nothing is trained or inferred again
+    before = {a: (out / f"train_{a}" / "last.pt").read_bytes() for a in res["arms"]}
+    assert mod.main(args) == 0
+    assert all((out / f"train_{a}" / "last.pt").read_bytes() == b for a, b in before.items())
+    assert (out / "train_ot" / "train_log.jsonl").read_text().count("\n") == 1
+    assert json.loads((out / "ablate_loss.json").read_text())["arms"] == res["arms"]
+    capsys.readouterr()
+
+    # another config in the same folders is refused by train, naming the key; a --set of a key
+    # that the arm sets is refused before anything runs
+    assert mod.main(args + ["--set", "loss.gt_match_radius=0.4"]) == 1
+    assert "loss.gt_match_radius: 0.48 -> 0.4" in capsys.readouterr().err
+    assert mod.main(args + ["--set", "loss.gamma=1"]) == 1
+    assert "--set loss.gamma clashes with arm 'ot'" in capsys.readouterr().err
+    assert all((out / f"train_{a}" / "last.pt").read_bytes() == b for a, b in before.items())
+
+
+@pytest.mark.slow  # 7-11 s: the 7 real pairs through the tiny model
+def test_ablate_loss_real_pairs(tiny_setup, shared_3dmatch, tmp_path, capsys):
+    root, _, _ = tiny_setup
+    cfg = tiny_config_file(tmp_path, root, train={"epochs": 1, "max_steps_per_epoch": 1})
+    mod = _load("ablate_loss")
+    out = tmp_path / "out"
+    assert mod.main(["--config", str(cfg), "--out", str(out), "--arms", "ce", "--max-steps", "1",
+                     "--max-pairs", "1", "--num-corr", "50", "--splits", "Synth3DMatch",
+                     "--real-root", str(shared_3dmatch)]) == 0
+    real = json.loads((out / "ablate_loss.json").read_text())["arms"]["ce"]["real_pairs"]
+    assert real["n_pairs"] == 7 and real["official_counted"] == 6
+    assert 0 <= real["registered"] <= 7 and 0 <= real["official_successes"] <= 6
+    s = real["summary"]
+    assert s["bootstrap"]["n_scenes"] == 7 and s["IR_ci"][0] <= s["IR"] <= s["IR_ci"][1]
+    table = (out / "ablate_loss.md").read_text()
+    assert f"| ce | {real['registered']}/7 | {real['official_successes']}/6 |" in table
+    assert "bootstrap interval over the 7 pairs" in table
+
+
+def test_real_pairs_script_without_the_data(tmp_path, capsys):
+    mod = _load("real_pairs")
+    assert mod.main(["--root", str(tmp_path / "none")]) == 2
+    assert "real pairs not found at" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="RGM_SHARED_3DMATCH"):
+        mod.load_real_pairs(tmp_path / "none")
+
+
+def test_ablate_loss_val_only(tiny_setup, tmp_path, capsys):
+    root, _, _ = tiny_setup
+    cfg = tiny_config_file(tmp_path, root, train={"epochs": 1, "max_steps_per_epoch": 1})
+    mod = _load("ablate_loss")
+    out = tmp_path / "out"
+    # no test split is read: a missing bench root is no error with --val-only
+    assert mod.main(["--config", str(cfg), "--out", str(out), "--arms", "focal-ir0.2", "--max-steps", "1",
+                     "--val-only", "--bench-root", str(tmp_path / "none"), "--set", "train.hard_match_every=0"]) == 0
+    res = json.loads((out / "ablate_loss.json").read_text())
+    arm = res["arms"]["focal-ir0.2"]
+    assert "test" not in arm and "real_pairs" not in arm and arm["val"]["step"] == 1
+    assert load_checkpoint(out / "train_focal-ir0.2" / "last.pt")["config"]["train"]["hard_match_every"] == 0
+    assert "Test splits" not in (out / "ablate_loss.md").read_text()
+    with pytest.raises(ConfigError):
+        mod.arm_config(cfg, "focal", {"loss": {"type": "ce"}}, out, None, None)
+    assert mod.main(["--config", str(cfg), "--out", str(out), "--bench-root", str(tmp_path / "none")]) == 1
+    assert "test split folder(s) not found" in capsys.readouterr().err
+

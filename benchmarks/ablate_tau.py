@@ -1,14 +1,19 @@
 """Ablate the Soft2Hard threshold tau from ONE inference cache: table and PNG of FMR/IR/RR vs tau.
 
+FMR, IR and RR (scene-averaged) carry their 95 % bootstrap interval over scenes (rgm_scene.report):
+the same scene resamples at every tau, so the intervals of two taus are comparable.
+
 Example: python benchmarks/ablate_tau.py --split Synth3DLoMatch --out out/ablate_tau
 """
 import argparse
 import json
+import math
 from pathlib import Path
 
 from rgm_scene.evaluate import run_benchmark
 from rgm_scene.paths import default_checkpoint, default_synth_root
 from rgm_scene.protocol import SPLITS
+from rgm_scene.report import interval_note, pct_ci
 
 
 def main(argv=None):
@@ -30,17 +35,19 @@ def main(argv=None):
                             progress=False, log=lambda *_: None)
         r = res["per_num_corr"][str(a.num_corr)]
         rows.append({"tau": tau, "FMR": r["FMR"], "IR": r["IR"], "RR": r["RR"],
+                     "FMR_ci": r["FMR_ci"], "IR_ci": r["IR_ci"], "RR_ci": r["RR_ci"], "bootstrap": r["bootstrap"],
                      "RR_pair_averaged": r["RR_pair_averaged"], "mean_n_corr": r["mean_n_corr"],
                      "network_calls": res["stats"]["network_calls"]})
     out = Path(a.out)
     (out / "ablate_tau.json").write_text(json.dumps(rows, indent=2))
     lines = [f"tau ablation on {a.split}, top-{a.num_corr} correspondences, one inference cache "
              f"(network passes: first tau {rows[0]['network_calls']}, later taus "
-             f"{sum(r['network_calls'] for r in rows[1:])})",
+             f"{sum(r['network_calls'] for r in rows[1:])}); {interval_note(rows)}",
              "| tau | FMR % | IR % | RR % (scene-avg) | RR % (pair-avg) | mean #corr |", "|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['tau']:.1f} | {100 * r['FMR']:.1f} | {100 * r['IR']:.1f} | {100 * r['RR']:.1f} "
-                     f"| {100 * r['RR_pair_averaged']:.1f} | {r['mean_n_corr']:.0f} |")
+        pair_rr = "n/a" if r["RR_pair_averaged"] is None else f"{100 * r['RR_pair_averaged']:.1f}"
+        lines.append(f"| {r['tau']:.1f} | {pct_ci(r, 'FMR').strip()} | {pct_ci(r, 'IR').strip()} | "
+                     f"{pct_ci(r, 'RR').strip()} | {pair_rr} | {r['mean_n_corr']:.0f} |")
     table = "\n".join(lines) + "\n"
     (out / "ablate_tau.md").write_text(table)
     print(table)
@@ -56,10 +63,15 @@ def plot(path, rows, split, k):
     taus = [r["tau"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4))
     for key in ("FMR", "IR", "RR"):
-        ax.plot(taus, [100 * r[key] for r in rows], marker="o", label=key)
+        y = [math.nan if r[key] is None else 100 * r[key] for r in rows]
+        (line,) = ax.plot(taus, y, marker="o", label=key)
+        ci = [r[f"{key}_ci"] for r in rows]
+        if any(c is not None for c in ci):  # the bootstrap interval as a band
+            ax.fill_between(taus, [math.nan if c is None else 100 * c[0] for c in ci],
+                            [math.nan if c is None else 100 * c[1] for c in ci], color=line.get_color(), alpha=0.15)
     ax.set_xlabel("tau (Soft2Hard row/column-sum threshold)")
     ax.set_ylabel("%")
-    ax.set_title(f"{split}, top-{k} correspondences")
+    ax.set_title(f"{split}, top-{k} correspondences (bands: 95 % bootstrap over scenes)")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

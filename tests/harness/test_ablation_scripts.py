@@ -122,3 +122,17 @@ def test_ablate_loss_val_only(tiny_setup, tmp_path, capsys):
     assert mod.main(["--config", str(cfg), "--out", str(out), "--bench-root", str(tmp_path / "none")]) == 1
     assert "test split folder(s) not found" in capsys.readouterr().err
 
+
+def test_ablate_tau_prints_the_intervals(tiny_setup, tmp_path, capsys):
+    root, ckpt, _ = tiny_setup
+    mod = _load("ablate_tau")
+    out = tmp_path / "tau"
+    mod.main(["--split", "Synth3DLoMatch", "--data-root", str(root), "--checkpoint", str(ckpt), "--out", str(out),
+              "--taus", "0.3", "0.7", "--num-corr", "50", "--max-pairs", "2", "--device", "cpu"])
+    rows = json.loads((out / "ablate_tau.json").read_text())
+    assert [r["tau"] for r in rows] == [0.3, 0.7] and rows[1]["network_calls"] == 0
+    for r in rows:  # one tiny scene: no interval over scenes, and the table says why
+        assert r["FMR_ci"] is None and r["RR_ci"] is None and r["bootstrap"]["n_scenes"] == 1
+    table = (out / "ablate_tau.md").read_text()
+    assert "95 % percentile bootstrap interval over the 1 scenes" in table and "fewer than 2 scenes" in table
+    assert table in capsys.readouterr().out and (out / "ablate_tau.png").stat().st_size > 0

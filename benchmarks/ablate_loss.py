@@ -207,7 +207,10 @@ def run(a) -> int:
            "arms": {}}
     for arm, cfg in cfgs.items():
         print(f"== {arm}: {arm_overrides(arm)}")
-        tr = train(cfg, resume=True, max_steps=a.max_steps)
+        try:
+            tr = train(cfg, resume=True, max_steps=a.max_steps)
+        except ValueError as exc:
+            raise ValueError(f"arm {arm}: {exc} (here: another --out, or delete {cfg.train.out_dir})") from None
         entry = {"overrides": arm_overrides(arm), "train_dir": cfg.train.out_dir, "step": tr["step"],
                  "val": val_figures(tr["history"])}
         ckpt = tr["checkpoint"]

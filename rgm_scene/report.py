@@ -271,7 +271,7 @@ def interval_note(summaries: Sequence[dict], unit: str = "scenes") -> str:
         return "no bootstrap intervals (results written before they existed)"
     b = boots[0]
     counts = sorted({c["n_scenes"] for c in boots})
-    over = f"the {counts[0]} {unit}" if len(counts) == 1 else f"each split's {unit} ({'/'.join(map(str, counts))})"
+    over = f"the {counts[0]} {unit}" if len(counts) == 1 else f"each line's {unit} ({'/'.join(map(str, counts))})"
     text = (f"[lo, hi]: {100 * b['level']:.0f} % percentile bootstrap interval over {over} "
             f"({b['resamples']} resamples, seed {b['seed']})")
     if any(s.get(f"{m}_ci") is None for s in summaries for m in SCENE_METRICS if s.get(m) is not None):

@@ -194,7 +194,8 @@ def test_bootstrap_with_one_scene_or_no_rr_scene(tmp_path):
     results = {"method": "rgm", "split": "X", "tau": 0.7, "n_pairs_all": 3, "per_num_corr": {"5": few, "10": one}}
     table = format_table(results, markdown=True)
     assert "| 5 |  66.7 [0.0, 100.0] |" in table and "| 10 |  50.0 |" in table
-    assert "95 % percentile bootstrap interval over the 3 scenes (1000 resamples, seed 0)" in table
+    assert "95 % percentile bootstrap interval over each line's scenes (1/3) (1000 resamples, seed 0)" in table
+    assert "interval over the 3 scenes (1000" in format_table({**results, "per_num_corr": {"5": few}})
     assert "none where fewer than 2 scenes have the figure" in table
     write_outputs(tmp_path, results)
     import csv

@@ -13,6 +13,7 @@ kpconv.kernel_points``) so every machine uses bit-identical kernels; other K are
 from __future__ import annotations
 
 import functools
+import logging
 import sys
 from pathlib import Path
 
@@ -23,6 +24,8 @@ SHELL_RATIO = 0.66
 DEFAULT_SEED = 42
 NUM_STARTS = 16
 DATA_DIR = Path(__file__).resolve().parent / "data"
+
+_log = logging.getLogger(__name__)
 
 
 def _energy_and_grad(flat: np.ndarray, n: int):
@@ -78,6 +81,8 @@ def _cached(num_points: int) -> np.ndarray:
         if pts.shape != (num_points, 3) or pts.dtype != np.float32 or not np.isfinite(pts).all():
             raise ValueError(f"kernel point file {path} is corrupt: shape {pts.shape}, dtype {pts.dtype}")
     else:
+        # 16 L-BFGS starts take seconds for larger K: say why the first convolution is slow
+        _log.info(f"no stored kernel points for K = {num_points} ({path}): computing them")
         pts = compute_kernel_points(num_points)
     pts.setflags(write=False)
     return pts

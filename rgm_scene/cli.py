@@ -2,6 +2,9 @@
 
 Every argument is checked before any work starts. A usage error is one line and exit status 2; a
 problem found later (a corrupt file, a bad config) is one line and exit status 1, never a traceback.
+Progress and warnings are the library's log records, shown on stderr while a command runs
+(``--quiet``: warnings and errors only, ``--verbose``: debug too); the result a user asked for (a
+table, the path written) is printed on stdout.
 """
 from __future__ import annotations
 
@@ -9,6 +12,7 @@ import argparse
 import sys
 from typing import Callable, NoReturn
 
+from rgm_scene.logs import command_logging, level_of
 from rgm_scene.paths import default_checkpoint, default_synth_root
 from rgm_scene.protocol import METHODS, SPLITS
 
@@ -17,13 +21,21 @@ DEFAULT_SYNTH_ROOT = str(default_synth_root())
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with one-line usage errors and --version."""
+    """argparse with one-line usage errors, --version and --quiet / --verbose."""
 
     def __init__(self, *args, **kwargs):
         from rgm_scene import __version__
 
         super().__init__(*args, **kwargs)
         self.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+        noise = self.add_mutually_exclusive_group()
+        noise.add_argument("-q", "--quiet", action="store_true",
+                           help="only warnings and errors on stderr (no progress bars either)")
+        noise.add_argument("-v", "--verbose", action="store_true", help="debug messages too")
+
+    def logging_for(self, args: argparse.Namespace):
+        """The command's logging (a context manager) at the level its --quiet / --verbose ask for."""
+        return command_logging(self.prog, level_of(args.quiet, args.verbose))
 
     def error(self, message: str) -> NoReturn:
         sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
@@ -104,8 +116,10 @@ def train_main(argv=None):
         overrides["train"]["device"] = a.device
     if a.data_root:
         overrides["data"]["root"] = a.data_root
-    cfg = _run(p.prog, load_config, a.config, overrides)
-    result = _run(p.prog, train, cfg, resume=a.resume, max_steps=a.max_steps, overwrite=a.overwrite)
+    with p.logging_for(a):
+        cfg = _run(p.prog, load_config, a.config, overrides)
+        result = _run(p.prog, train, cfg, resume=a.resume, max_steps=a.max_steps, overwrite=a.overwrite,
+                      progress=not a.quiet)
     if result["state"].rank == 0:
         print(f"checkpoint: {result['checkpoint']}")
 
@@ -150,6 +164,7 @@ def benchmark_main(argv=None):
 
     from rgm_scene.config import load_config
     from rgm_scene.evaluate import run_benchmark
+    from rgm_scene.report import format_table
     from rgm_scene.runtime import flush_denormals
 
     flush_denormals()
@@ -168,11 +183,15 @@ def benchmark_main(argv=None):
     if a.method == "rgm" and not Path(a.checkpoint).is_file():
         p.error(f"argument --checkpoint: file not found: {a.checkpoint}")
     _device(p, a.device)
-    cfg = _run(p.prog, load_config, a.config) if a.config else None
-    _run(p.prog, run_benchmark, a.split, root, a.out, method=a.method, checkpoint=a.checkpoint, tau=a.tau,
-         num_corr=a.num_corr, device=a.device, cfg=cfg, max_pairs=a.max_pairs,
-         progress=not a.no_progress, replace_stale=a.replace_stale_cache, export_corr=a.export_corr,
-         benchmark_root=a.benchmark_root, fragments_root=a.fragments_root)
+    with p.logging_for(a):
+        cfg = _run(p.prog, load_config, a.config) if a.config else None
+        results = _run(p.prog, run_benchmark, a.split, root, a.out, method=a.method, checkpoint=a.checkpoint,
+                       tau=a.tau, num_corr=a.num_corr, device=a.device, cfg=cfg, max_pairs=a.max_pairs,
+                       progress=not (a.no_progress or a.quiet), replace_stale=a.replace_stale_cache,
+                       export_corr=a.export_corr, benchmark_root=a.benchmark_root,
+                       fragments_root=a.fragments_root)
+    if results is not None:  # None on torchrun ranks other than 0
+        print(format_table(results))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -180,7 +199,6 @@ def benchmark_main(argv=None):
 # ---------------------------------------------------------------------------------------------
 
 def register_main(argv=None):
-    import logging
     from pathlib import Path
 
     from rgm_scene.register import register_files
@@ -200,8 +218,8 @@ def register_main(argv=None):
         if not Path(getattr(a, name)).is_file():
             p.error(f"argument {name if name != 'checkpoint' else '--checkpoint'}: file not found: {getattr(a, name)}")
     _device(p, a.device)
-    logging.basicConfig(format=f"{p.prog}: warning: %(message)s", level=logging.WARNING)
-    s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr)
+    with p.logging_for(a):
+        s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr)
     print(f"{s['n_correspondences']} correspondences; transform (src -> tgt) written to {a.out}/transform.txt")
 
 

@@ -13,6 +13,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -28,12 +29,14 @@ from rgm_scene.config import Config
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_benchmark, load_fragment, voxelize
 from rgm_scene.pipeline import PairOutput, estimate, infer, match
 from rgm_scene.protocol import METHODS, SPLITS
-from rgm_scene.report import (PairRow, RowKey, format_table, score_pair, summarise, timing_summary, write_est_logs,
+from rgm_scene.report import (PairRow, RowKey, score_pair, summarise, timing_summary, write_est_logs,
                               write_outputs)
 
 
 CACHE_FORMAT = 2      # PairOutput.to_npz's layout; an older cache is stale
 RESULTS_VERSION = 2   # bump with any code change that alters a per-pair number: old rows become stale
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -56,7 +59,7 @@ class BenchmarkRun:
     cfg: Config
     stats: BenchmarkStats
     progress: bool = True
-    log: Callable[[str], None] = print
+    log: Callable[[str], None] = _log.info
     identity: dict = dataclasses.field(default_factory=dict)   # what every row depends on but its data
     export_corr: bool = False   # write each row's correspondences (export_correspondences)
     benchmark_root: Optional[Path] = None  # where the records' gt.log / gt.info were read
@@ -264,7 +267,7 @@ def output_lock(out_dir: Path):
         yield
 
 
-def check_cache_identity(out_dir: Path, ident: dict, replace_stale: bool = False, log=print) -> None:
+def check_cache_identity(out_dir: Path, ident: dict, replace_stale: bool = False, log=_log.info) -> None:
     """A cache made with another checkpoint or network setting must not be mixed in: an error, or
     with ``replace_stale`` the stale cache and the per-pair results derived from it are removed."""
     path = out_dir / "cache" / "identity.json"
@@ -348,14 +351,15 @@ def with_settings_of(base: Config, override: Optional[Config]) -> Config:
 def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoint=None,
                   tau: Optional[float] = None, num_corr: Optional[Sequence[int]] = None,
                   device: str = "auto", cfg: Optional[Config] = None, max_pairs: Optional[int] = None,
-                  progress: bool = True, log=print, replace_stale: bool = False, export_corr: bool = False,
+                  progress: bool = True, log=_log.info, replace_stale: bool = False, export_corr: bool = False,
                   benchmark_root=None, fragments_root=None) -> Optional[dict]:
     """Run one split end to end; write results.{json,csv,md} and pairs.jsonl into ``out_dir`` and
     return results.json's content (None on torchrun ranks other than 0, which share the inference).
     ``replace_stale``: a cache from another checkpoint or network setting is removed, not an error.
     ``benchmark_root`` (holding <split>/<scene>/gt.log, gt.info) and ``fragments_root`` (holding
     <scene>/cloud_bin_<k>.*) default to ``data_root``, so Predator's and GeoTransformer's layouts
-    work in place."""
+    work in place. Progress goes to ``log`` (default: this module's logger, INFO); nothing is
+    printed: the caller shows the table (``rgm_scene.report.format_table(results)``)."""
     check_settings(method, tau, num_corr, max_pairs)
     benchmark_root = Path(data_root if benchmark_root is None else benchmark_root)
     fragments_root = Path(data_root if fragments_root is None else fragments_root)
@@ -413,7 +417,6 @@ def _run_locked(split, benchmark_root, fragments_root, out_dir, method, checkpoi
     results = _results(split, method, tau, checkpoint, run, per_setting)
     write_outputs(out_dir, results)
     write_est_logs(out_dir, split, records, per_setting)
-    log(format_table(results))
     return results
 
 

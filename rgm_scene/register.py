@@ -12,7 +12,7 @@ from rgm_scene.data.threedmatch import load_fragment
 from rgm_scene.data.transforms import apply_transform
 from rgm_scene.pipeline import register, scan_warnings
 
-log = logging.getLogger("rgm_scene.register")
+log = logging.getLogger(__name__)
 
 
 def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=None, num_corr=None,

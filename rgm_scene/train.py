@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import math
 import os
 import time
@@ -29,6 +30,8 @@ from rgm_scene.metrics import inlier_ratio
 from rgm_scene.network import RGMNetwork, collate_pairs
 from rgm_scene.pipeline import PairOutput, estimate, match
 from rgm_scene.runtime import dist_info, finish_distributed, init_distributed, resolve_device
+
+_log = logging.getLogger(__name__)
 
 
 def batch_targets(out: dict, transforms, radius: float, ignore_radius: float = 0.0):
@@ -337,10 +340,11 @@ def prepare_out_dir(out_dir: Path, resume: bool, overwrite: bool, delete: bool =
 
 
 def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
-          log: Callable[[str], None] = print, progress: bool = True, overwrite: bool = False) -> dict:
+          log: Callable[[str], None] = _log.info, progress: bool = True, overwrite: bool = False) -> dict:
     """Train from ``cfg``; returns the per-epoch history, the step count, the checkpoint path and the
     final TrainState. Checkpoints (last.pt) and train_log.jsonl go to ``cfg.train.out_dir``; an out
-    dir holding an earlier run needs ``resume`` or ``overwrite``."""
+    dir holding an earlier run needs ``resume`` or ``overwrite``. One line per epoch goes to ``log``
+    (default: this module's logger, INFO); ``progress``: a tqdm bar over the epoch."""
     if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
     out_dir = Path(cfg.train.out_dir)

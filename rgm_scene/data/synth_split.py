@@ -9,6 +9,7 @@ leaves the existing split untouched, and a failure during the swap moves everyth
 from __future__ import annotations
 
 import json
+import logging
 import os
 import pickle
 import re
@@ -28,6 +29,8 @@ from rgm_scene.data.threedmatch import write_gt_info, write_gt_log, write_gt_ove
 BENCHMARKS = ("Synth3DMatch", "Synth3DLoMatch")
 HIGH_OVERLAP = 0.30
 DEFAULT_NUM_SCENES = {"train": 180, "val": 10, "test": 11}
+
+_log = logging.getLogger(__name__)
 
 
 def benchmark_of(overlap: float) -> Optional[str]:
@@ -148,13 +151,14 @@ def _write_manifest(root: Path, split: str, entry: dict) -> None:
 
 def generate_split(root, split: str, num_scenes: Optional[int] = None, seed: int = 0,
                    params: Optional[SynthParams] = None, workers: int = 1, verbose: bool = False,
-                   log: Callable[[str], None] = print) -> dict:
+                   log: Callable[[str], None] = _log.info) -> dict:
     """Generate ``num_scenes`` scenes of ``split`` under ``root`` with ``workers`` processes and
     update manifest.json; the earlier files of this split are replaced only once all is written.
 
     Returns the manifest entry of the split: seed, scenes, params, counts (fragments, points per
-    fragment, pairs per benchmark / pair list). Per-scene seconds go to ``log`` (not the manifest,
-    which is byte-identical for a seed)."""
+    fragment, pairs per benchmark / pair list). With ``verbose``, per-scene seconds go to ``log``
+    (default: this module's logger, INFO; not the manifest, which is byte-identical for a seed).
+    An earlier copy that cannot be deleted is a logged warning, whatever ``log`` is."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     params = params or SynthParams()
@@ -236,8 +240,8 @@ def generate_split(root, split: str, num_scenes: Optional[int] = None, seed: int
     try:
         shutil.rmtree(trash)
     except OSError as exc:
-        log(f"warning: the new {split} split is in place, but its earlier copy could not be deleted "
-            f"({exc}); it is kept in {trash}")
+        _log.warning(f"the new {split} split is in place, but its earlier copy could not be deleted "
+                     f"({exc}); it is kept in {trash}")
     if verbose:
         log(f"[{split}] {num_scenes} scenes in {elapsed:.1f} s with {workers} worker(s): "
             f"{elapsed / num_scenes:.1f} s per scene")

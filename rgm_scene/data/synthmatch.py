@@ -36,6 +36,7 @@ from rgm_scene.data.synth_scene import (GENERATOR_VERSION, LOW_OVERLAP, SPLITS, 
                                         generate_scene, scene_name, scene_rng)
 from rgm_scene.data.synth_split import (BENCHMARKS, DEFAULT_NUM_SCENES, HIGH_OVERLAP, benchmark_of,  # noqa: F401
                                         check_replaceable, generate_split, write_scene)
+from rgm_scene.logs import command_logging, level_of
 
 PROG = "rgm-synthmatch"
 
@@ -95,7 +96,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                          "does not depend on it")
     ap.add_argument("--set", action="append", default=[], metavar="KNOB=VALUE",
                     help="any other SynthParams knob, e.g. --set clutter_per_m2=0.8 (repeatable)")
-    ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--quiet", action="store_true", help="no per-scene progress (warnings and errors only)")
     args = ap.parse_args(argv)
 
     # Every argument is checked before anything is read, generated or removed.
@@ -139,17 +140,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except ValueError:   # not the main thread: no handler
         previous = None
     try:
-        for split in splits:
-            t0 = time.perf_counter()
-            try:
-                entry = generate_split(root, split, args.num_scenes, args.seed, params, workers=workers,
-                                       verbose=not args.quiet)
-            except (OSError, ValueError) as exc:
-                _fail(f"generating the {split} split failed, the earlier one is unchanged: {exc}", code=1)
-            c = entry["counts"]
-            print(f"[{split}] {entry['num_scenes']} scenes, {c['fragments']} fragments, points/fragment "
-                  f"{c['points_per_fragment']}, pairs {c['pairs']}, {time.perf_counter() - t0:.1f} s -> {root}",
-                  flush=True)
+        with command_logging(PROG, level_of(quiet=args.quiet)):
+            for split in splits:
+                t0 = time.perf_counter()
+                try:
+                    entry = generate_split(root, split, args.num_scenes, args.seed, params, workers=workers,
+                                           verbose=not args.quiet)
+                except (OSError, ValueError) as exc:
+                    _fail(f"generating the {split} split failed, the earlier one is unchanged: {exc}", code=1)
+                c = entry["counts"]
+                # the result (what was written where) stays on stdout; per-scene progress is logged
+                print(f"[{split}] {entry['num_scenes']} scenes, {c['fragments']} fragments, points/fragment "
+                      f"{c['points_per_fragment']}, pairs {c['pairs']}, {time.perf_counter() - t0:.1f} s -> {root}",
+                      flush=True)
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

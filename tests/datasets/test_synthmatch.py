@@ -1,6 +1,7 @@
 """SynthMatch generator: determinism (seed, worker count), overlap bands, ground truth, gt.info,
 loaders, and that a failed or refused regeneration never loses the existing split."""
 import json
+import logging
 import os
 import pickle
 import shutil
@@ -332,7 +333,7 @@ def _undeletable(monkeypatch, folder: Path):
     monkeypatch.setattr(shutil, "rmtree", rmtree)
 
 
-def test_undeletable_scene_folder_never_leaves_a_half_deleted_split(existing, monkeypatch, capsys):
+def test_undeletable_scene_folder_never_leaves_a_half_deleted_split(existing, monkeypatch, caplog):
     root, before = existing
     _undeletable(monkeypatch, root / "synth-test-001")
     small = sm.SynthParams(fragments_per_scene=3, frames_per_fragment=2, width=32, height=24, tsdf_voxel=0.012)
@@ -344,8 +345,9 @@ def test_undeletable_scene_folder_never_leaves_a_half_deleted_split(existing, mo
         assert len(list((root / s).glob("cloud_bin_*.npy"))) == 3
     for b in sm.BENCHMARKS:
         assert len(load_benchmark(root, b)) == entry["counts"]["pairs"][b]
-    # ... and the old copy that could not be deleted is reported, not silently mixed in.
-    assert "could not be deleted" in capsys.readouterr().out
+    # ... and the old copy that could not be deleted is reported (a logged warning), not silently mixed in.
+    warned = [r for r in caplog.records if r.name == "rgm_scene.data.synth_split" and r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "could not be deleted" in warned[0].getMessage()
     assert (root / "synth-test-000" / "cloud_bin_0.npy").read_bytes() != before["synth-test-000/cloud_bin_0.npy"]
 
 

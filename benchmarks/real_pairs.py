@@ -26,7 +26,9 @@ from rgm_scene.paths import default_checkpoint, shared_3dmatch
 from rgm_scene.report import format_scene_table, score_pair, summarise
 
 
-def main(argv=None) -> int:
+def main(argv=None, progress: bool = True) -> int:
+    """The command; ``progress=False`` (or --no-progress) hides the bar, which is also hidden when
+    stderr is not a terminal."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=shared_3dmatch(),
                     help="shared/data/3dmatch folder (default: $RGM_SHARED_3DMATCH or ../shared beside the checkout)")
@@ -41,7 +43,9 @@ def main(argv=None) -> int:
     ap.add_argument("--corr-radius", type=float, default=0.0375,
                     help="ground-truth correspondence radius of the correspondence RMSE (metres)")
     ap.add_argument("--json", type=Path, default=None, help="write per-pair rows here")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    progress = progress and not args.no_progress
 
     pairs_dir = args.root / "pairs"
     if not pairs_dir.is_dir():
@@ -70,7 +74,7 @@ def main(argv=None) -> int:
 
     rows = []
     dirs = sorted(p for p in pairs_dir.iterdir() if (p / "info.json").is_file())
-    for d in tqdm(dirs, desc="real pairs"):
+    for d in tqdm(dirs, desc="real pairs", disable=None if progress else True, leave=False):
         info = json.loads((d / "info.json").read_text())
         src = np.load(d / "src.npy")
         tgt = np.load(d / "tgt.npy")

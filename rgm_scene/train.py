@@ -34,6 +34,12 @@ from rgm_scene.runtime import dist_info, finish_distributed, init_distributed, r
 _log = logging.getLogger(__name__)
 
 
+def _bar_disable(progress: bool) -> Optional[bool]:
+    """tqdm's ``disable``: off when asked, and also when stderr is not a terminal (None), so a
+    log file gets no bar lines."""
+    return None if progress else True
+
+
 def batch_targets(out: dict, transforms, radius: float, ignore_radius: float = 0.0):
     """Ground-truth matrices for a padded batch: (B, n+1, m+1) gt, its valid-entry mask (without
     the unmatched pairs closer than ignore_radius metres), and the per-pair node matches
@@ -111,12 +117,13 @@ def _datasets(cfg: Config):
 
 
 @torch.no_grad()
-def validate(model, dataset, cfg: Config, device) -> dict:
+def validate(model, dataset, cfg: Config, device, progress: bool = False) -> dict:
     """Validation loss, hard-match inlier ratio and registration recall (RMSE of gt matches < 0.2 m),
-    one network pass per pair (no test-time iteration) and at most 10k RANSAC iterations."""
+    one network pass per pair (no test-time iteration) and at most 10k RANSAC iterations;
+    ``progress``: a tqdm bar over the pairs."""
     model.eval()
     losses, irs, successes, top1 = [], [], [], []
-    for idx in range(len(dataset)):
+    for idx in tqdm(range(len(dataset)), desc="validation", disable=_bar_disable(progress), leave=False):
         item = dataset[idx]
         batch = collate_pairs([item], cfg, device)
         out = model(batch)
@@ -304,7 +311,7 @@ def train_epoch(state: TrainState, train_set, cfg: Config, max_steps: Optional[i
         end = min(end, state.batch_in_epoch + max_steps - state.step)
     sampler.set(state.epoch, batches[state.batch_in_epoch:end])
     bar = tqdm(zip(range(state.batch_in_epoch, end), loader), desc=f"epoch {state.epoch}",
-               total=end - state.batch_in_epoch, disable=not progress or state.rank != 0, leave=False)
+               total=end - state.batch_in_epoch, disable=_bar_disable(progress and state.rank == 0), leave=False)
     for b, batch in bar:
         fig = train_step(state, batch, cfg)
         state.batch_in_epoch = b + 1
@@ -344,7 +351,7 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
     """Train from ``cfg``; returns the per-epoch history, the step count, the checkpoint path and the
     final TrainState. Checkpoints (last.pt) and train_log.jsonl go to ``cfg.train.out_dir``; an out
     dir holding an earlier run needs ``resume`` or ``overwrite``. One line per epoch goes to ``log``
-    (default: this module's logger, INFO); ``progress``: a tqdm bar over the epoch."""
+    (default: this module's logger, INFO); ``progress``: tqdm bars over the epoch and validation."""
     if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
     out_dir = Path(cfg.train.out_dir)
@@ -357,7 +364,7 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
         row = train_epoch(state, train_set, cfg, max_steps, progress, loader)
         if row is not None and state.rank == 0:
             if len(val_set) > 0:
-                row.update(validate(state.model, val_set, cfg, state.device))
+                row.update(validate(state.model, val_set, cfg, state.device, progress))
             state.history.append(row)
             out_dir.mkdir(parents=True, exist_ok=True)
             with open(out_dir / "train_log.jsonl", "a") as fh:

@@ -1,6 +1,7 @@
 """Issue 13's usability items: the commands' logging (progress on stderr, results on stdout,
 --quiet), the progress bars, rgm-register --show, and the speed benchmarks without ../shared."""
 import logging
+from pathlib import Path
 
 import pytest
 
@@ -8,6 +9,7 @@ from harness_utils import tiny_config_file
 from rgm_scene.cli import benchmark_main, train_main
 from rgm_scene.logs import PACKAGES, command_logging, level_of
 
+REPO = Path(__file__).resolve().parents[2]
 SPLIT = "Synth3DMatch"
 
 
@@ -65,3 +67,49 @@ def test_train_prints_the_checkpoint_and_logs_epochs(setup, tmp_path, capsys):
     assert captured.out == f"checkpoint: {tmp_path / 'train' / 'last.pt'}\n"
     (epoch_line,) = [line for line in captured.err.splitlines() if line.startswith("epoch=0 ")]
     assert "val_loss=" in epoch_line
+
+
+def _recording_tqdm(monkeypatch, module):
+    """Replace ``module.tqdm`` by a tqdm that records the keyword arguments of every bar."""
+    calls = []
+    real = module.tqdm
+
+    class Recorder(real):
+        def __init__(self, *args, **kwargs):
+            calls.append(kwargs)
+            super().__init__(*args, **kwargs)
+    monkeypatch.setattr(module, "tqdm", Recorder)
+    return calls
+
+
+def test_training_and_validation_bars_follow_progress_and_the_terminal(setup, tmp_path, monkeypatch):
+    from rgm_scene import train as tr
+    from rgm_scene.config import load_config
+
+    root, _, _ = setup
+    calls = _recording_tqdm(monkeypatch, tr)
+    cfg = load_config(tiny_config_file(tmp_path, root, train={"epochs": 1, "max_steps_per_epoch": 1}))
+    tr.train(cfg, progress=True, log=lambda *_: None)
+    # None: tqdm shows the bar only when stderr is a terminal (a log file gets no bar lines)
+    assert [(c["desc"], c["disable"]) for c in calls] == [("epoch 0", None), ("validation", None)]
+    calls.clear()
+    tr.train(cfg, progress=False, overwrite=True, log=lambda *_: None)
+    assert [(c["desc"], c["disable"]) for c in calls] == [("epoch 0", True), ("validation", True)]
+
+
+def test_real_pairs_bar_follows_progress(setup, shared_3dmatch, tmp_path, monkeypatch):
+    import importlib.util
+
+    _, ckpt, _ = setup
+    spec = importlib.util.spec_from_file_location("real_pairs", REPO / "benchmarks" / "real_pairs.py")
+    real_pairs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(real_pairs)
+    # one real pair (the tiny checkpoint registers it in about a second)
+    (tmp_path / "pairs").mkdir()
+    (tmp_path / "pairs" / "redkitchen_0_5_regtr").symlink_to(shared_3dmatch / "pairs" / "redkitchen_0_5_regtr")
+    (tmp_path / "benchmarks").symlink_to(shared_3dmatch / "benchmarks")
+    calls = _recording_tqdm(monkeypatch, real_pairs)
+    argv = ["--root", str(tmp_path), "--method", "rgm", "--checkpoint", str(ckpt), "--device", "cpu"]
+    for kwargs, extra in (({}, []), ({"progress": False}, []), ({}, ["--no-progress"])):
+        assert real_pairs.main(argv + extra, **kwargs) == 0
+    assert [c["disable"] for c in calls] == [None, True, True]

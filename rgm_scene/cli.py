@@ -201,7 +201,7 @@ def benchmark_main(argv=None):
 def register_main(argv=None):
     from pathlib import Path
 
-    from rgm_scene.register import register_files
+    from rgm_scene.register import display_problem, register_files
     from rgm_scene.runtime import flush_denormals
 
     flush_denormals()
@@ -213,13 +213,21 @@ def register_main(argv=None):
     p.add_argument("--device", default="auto")
     p.add_argument("--tau", type=unit_interval, default=None)
     p.add_argument("--num-corr", type=positive_int, default=None)
+    p.add_argument("--show", action="store_true",
+                   help="also open an Open3D window with the aligned pair and the correspondences as lines "
+                        "(needs a display; the files, alignment.png included, are written either way)")
     a = p.parse_args(argv)
+    # before anything else: a window that cannot open must not cost a registration first
+    problem = display_problem() if a.show else None
+    if problem:
+        p.error(f"argument --show: {problem}")
     for name in ("src", "tgt", "checkpoint"):
         if not Path(getattr(a, name)).is_file():
             p.error(f"argument {name if name != 'checkpoint' else '--checkpoint'}: file not found: {getattr(a, name)}")
     _device(p, a.device)
     with p.logging_for(a):
-        s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr)
+        s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr,
+                 show=a.show)
     print(f"{s['n_correspondences']} correspondences; transform (src -> tgt) written to {a.out}/transform.txt")
 
 

@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import sys
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -16,9 +19,10 @@ log = logging.getLogger(__name__)
 
 
 def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=None, num_corr=None,
-                   seed=0) -> dict:
+                   seed=0, show: bool = False) -> dict:
     """Estimate T mapping SRC into TGT; write transform.txt, aligned_src.ply, correspondences.csv,
-    alignment.png and summary.json into ``out_dir``. Inputs: .ply / .pcd / .npy, metres."""
+    alignment.png and summary.json into ``out_dir``. Inputs: .ply / .pcd / .npy, metres.
+    ``show``: then open an Open3D window on the result (:func:`show_alignment`)."""
     model, cfg, dev = load_model(checkpoint, device)
     # float64: the pipeline centres each cloud before the float32 network sees it
     src_full = load_fragment(src_path, dtype=np.float64)
@@ -46,7 +50,53 @@ def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=N
     summary = {"transform": T.tolist(), "n_correspondences": int(len(corr)), "tau": tau,
                "n_src_points": int(len(reg.src)), "n_tgt_points": int(len(reg.tgt))}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if show:
+        log.info(f"results written to {out}; showing the aligned pair (close the window to finish)")
+        show_alignment(apply_transform(reg.src, T), reg.tgt, apply_transform(corr.src, T), corr.tgt,
+                       cfg.matching.ransac_distance)
     return summary
+
+
+def display_problem() -> Optional[str]:
+    """Why no window can open here, or None. On Linux and the BSDs a window needs an X11 or Wayland
+    session (DISPLAY or WAYLAND_DISPLAY); macOS and Windows are assumed to have a desktop."""
+    if sys.platform in ("darwin", "win32", "cygwin"):
+        return None
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return None
+    return "no display to open a window on (neither DISPLAY nor WAYLAND_DISPLAY is set); alignment.png needs none"
+
+
+# colours of the window, as in alignment.png (matplotlib's tab:orange / tab:blue)
+SRC_COLOUR, TGT_COLOUR = (1.0, 0.498, 0.055), (0.122, 0.467, 0.706)
+INLIER_COLOUR, OUTLIER_COLOUR = (0.173, 0.627, 0.173), (0.839, 0.153, 0.157)
+
+
+def show_alignment(src_aligned: np.ndarray, tgt: np.ndarray, corr_src: np.ndarray, corr_tgt: np.ndarray,
+                   inlier_distance: float, title: str = "rgm-register") -> list:
+    """Open an Open3D window (blocks until it is closed) on the aligned source (orange), the target
+    (blue) and one line per correspondence, green where its two ends lie within ``inlier_distance``
+    metres after alignment (RANSAC's inliers), red elsewhere. src_aligned (N, 3), tgt (M, 3),
+    corr_src / corr_tgt (K, 3): metres, all in the target's frame (src and corr_src already
+    transformed). Returns the geometries drawn: [source cloud, target cloud, LineSet]."""
+    import open3d as o3d
+
+    def cloud(points, colour):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+        pcd.paint_uniform_color(colour)
+        return pcd
+
+    a = np.asarray(corr_src, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(corr_tgt, dtype=np.float64).reshape(-1, 3)
+    k = len(a)
+    lines = o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.concatenate([a, b])),
+                                 o3d.utility.Vector2iVector(np.stack([np.arange(k), np.arange(k) + k], 1)
+                                                            .astype(np.int32)))
+    inlier = np.linalg.norm(a - b, axis=1) < inlier_distance
+    lines.colors = o3d.utility.Vector3dVector(np.where(inlier[:, None], INLIER_COLOUR, OUTLIER_COLOUR))
+    geometries = [cloud(src_aligned, SRC_COLOUR), cloud(tgt, TGT_COLOUR), lines]
+    o3d.visualization.draw_geometries(geometries, window_name=title)
+    return geometries
 
 
 def write_ply(path, points: np.ndarray) -> None:

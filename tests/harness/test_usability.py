@@ -113,3 +113,88 @@ def test_real_pairs_bar_follows_progress(setup, shared_3dmatch, tmp_path, monkey
     for kwargs, extra in (({}, []), ({"progress": False}, []), ({}, ["--no-progress"])):
         assert real_pairs.main(argv + extra, **kwargs) == 0
     assert [c["disable"] for c in calls] == [None, True, True]
+
+
+def _record_windows(monkeypatch):
+    """open3d.visualization.draw_geometries replaced by a recorder: the geometry lists it got."""
+    import open3d as o3d
+
+    windows = []
+    monkeypatch.setattr(o3d.visualization, "draw_geometries", lambda geometries, **kw: windows.append(geometries))
+    return windows
+
+
+def test_show_without_a_display_fails_before_any_work(tmp_path, monkeypatch, capsys):
+    from rgm_scene.cli import register_main
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    windows = _record_windows(monkeypatch)
+    # the inputs do not even exist: the display is checked first
+    with pytest.raises(SystemExit) as stop:
+        register_main([str(tmp_path / "src.npy"), str(tmp_path / "tgt.npy"), "--out", str(tmp_path / "o"), "--show"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1, err
+    assert err[0].startswith("rgm-register: error: argument --show: no display") and "DISPLAY" in err[0]
+    assert windows == [] and not (tmp_path / "o").exists()
+
+
+def test_show_draws_the_aligned_pair_and_one_line_per_correspondence(setup, tmp_path, monkeypatch, capsys):
+    import json
+
+    import numpy as np
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from rgm_scene.cli import register_main
+    from rgm_scene.data.threedmatch import load_fragment
+    from rgm_scene.data.transforms import apply_transform
+    from rgm_scene.register import SRC_COLOUR, TGT_COLOUR
+
+    root, ckpt, cfg = setup
+    monkeypatch.setenv("DISPLAY", ":99")
+    windows = _record_windows(monkeypatch)
+    src_file, tgt_file = root / "synth-test-000" / "cloud_bin_1.npy", root / "synth-test-000" / "cloud_bin_0.npy"
+    out = tmp_path / "o"
+    register_main([str(src_file), str(tgt_file), "--checkpoint", str(ckpt), "--out", str(out), "--tau", "0.0",
+                   "--device", "cpu", "--show"])
+    assert "correspondences; transform (src -> tgt) written to" in capsys.readouterr().out
+    for name in ("transform.txt", "aligned_src.ply", "correspondences.csv", "alignment.png"):
+        assert (out / name).stat().st_size > 0   # the PNG stays: --show adds the window
+    (geometries,) = windows
+    src, tgt, lines = geometries
+    assert isinstance(src, o3d.geometry.PointCloud) and isinstance(tgt, o3d.geometry.PointCloud)
+    assert isinstance(lines, o3d.geometry.LineSet)
+    summary = json.loads((out / "summary.json").read_text())
+    T = np.loadtxt(out / "transform.txt")
+    csv = np.loadtxt(out / "correspondences.csv", delimiter=",", skiprows=1, ndmin=2)
+    k = summary["n_correspondences"]
+    assert k >= 3 and len(lines.lines) == k == len(csv)
+    ends = np.asarray(lines.points)
+    pairs = np.asarray(lines.lines)
+    assert np.array_equal(pairs, np.stack([np.arange(k), np.arange(k) + k], 1))
+    # line ends: the source end transformed by T, the target end where it was
+    assert np.allclose(ends[:k], apply_transform(csv[:, :3], T), atol=1e-4)
+    assert np.allclose(ends[k:], csv[:, 3:6], atol=1e-4)
+    # the clouds are the voxelised ones the network saw, the source already moved into the target's
+    # frame: each shown point lies within a voxel diagonal of the transformed (or target) input
+    diagonal = cfg.data.voxel_size * 3 ** 0.5
+    shown_src, shown_tgt = np.asarray(src.points), np.asarray(tgt.points)
+    assert len(shown_src) == summary["n_src_points"] and len(shown_tgt) == summary["n_tgt_points"]
+    moved = apply_transform(load_fragment(src_file, dtype=np.float64), T)
+    assert cKDTree(moved).query(shown_src)[0].max() <= diagonal
+    assert cKDTree(load_fragment(tgt_file, dtype=np.float64)).query(shown_tgt)[0].max() <= diagonal
+    assert np.allclose(np.asarray(src.colors), SRC_COLOUR) and np.allclose(np.asarray(tgt.colors), TGT_COLOUR)
+
+
+def test_show_alignment_colours_the_lines_by_their_residual(monkeypatch):
+    import numpy as np
+
+    from rgm_scene.register import INLIER_COLOUR, OUTLIER_COLOUR, show_alignment
+
+    windows = _record_windows(monkeypatch)
+    tgt = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    corr_src = tgt + np.array([[0.0, 0, 0], [0.05, 0, 0], [0, 0.5, 0]])   # metres off: inlier, inlier, outlier
+    geometries = show_alignment(corr_src, tgt, corr_src, tgt, inlier_distance=0.1, title="t")
+    assert windows == [geometries]
+    assert np.allclose(np.asarray(geometries[2].colors), [INLIER_COLOUR, INLIER_COLOUR, OUTLIER_COLOUR])

@@ -15,18 +15,22 @@ other load and logsumexp slows down up to 100x (measured: 11 vs 990 Sinkhorn it/
 from __future__ import annotations
 
 import argparse
-import json
 import platform
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from rgm_scene.config import HeadConfig
-from rgm_scene.matching import soft2hard
-from rgm_scene.model.graph_matching import append_slack, sinkhorn
-from rgm_scene.model.rgm import RGMHead
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._common import write_json  # noqa: E402
+from rgm_scene.config import HeadConfig  # noqa: E402
+from rgm_scene.matching import soft2hard  # noqa: E402
+from rgm_scene.model.graph_matching import append_slack, sinkhorn  # noqa: E402
+from rgm_scene.model.rgm import RGMHead  # noqa: E402
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -115,10 +119,7 @@ def main(argv=None):
     if args.threads:
         torch.set_num_threads(args.threads)
     result = run(args.sizes, args.repeats)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
-        print(f"wrote {args.json}")
+    write_json(args.json, result)
     return result
 
 

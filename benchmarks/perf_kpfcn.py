@@ -13,7 +13,8 @@ original / variant (> 1: faster); the minimum and its ratio are printed too (on 
 the fastest run is the one least disturbed). The pyramid is built once, outside the timings.
 
 Input: a real 3DMatch pair from shared/data/3dmatch/pairs (src and tgt stacked as one batch, as in
-training); without that folder, a generated room-corner pair of similar size (say which in a report).
+training; rgm_scene.paths.shared_3dmatch() finds the folder); without it, a generated room-corner
+pair of similar size (benchmarks/_common.py). The first line printed says which.
 
     python benchmarks/perf_kpfcn.py [--threads 2] [--repeats 5] [--widths synthmatch 3dmatch]
         [--variants original +share_influence +cpu_kernels +two_pass_norm all] [--passes fwd fwdbwd]
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import statistics
@@ -41,16 +41,17 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks._common import real_or_generated_pair, write_json  # noqa: E402
 from kpconv.config import KPFCNConfig  # noqa: E402
 from kpconv.fcn import KPFCN  # noqa: E402
 from kpconv.grid import grid_subsample  # noqa: E402
 from kpconv.pyramid import build_pyramid  # noqa: E402
 from rgm_scene.config import load_config  # noqa: E402
+from rgm_scene.paths import shared_3dmatch  # noqa: E402
 
 SWITCHES = ("share_influence", "cpu_kernels", "two_pass_norm")
 VARIANTS = ("original",) + tuple("+" + s for s in SWITCHES) + ("all",)
 WIDTHS = {"synthmatch": REPO / "configs" / "synthmatch.yaml", "3dmatch": REPO / "configs" / "3dmatch.yaml"}
-DEFAULT_DATA = Path(os.environ.get("RGM_SHARED_3DMATCH", REPO.parent / "shared" / "data" / "3dmatch"))
 
 
 def variant_config(base: KPFCNConfig, variant: str) -> KPFCNConfig:
@@ -64,43 +65,6 @@ def variant_config(base: KPFCNConfig, variant: str) -> KPFCNConfig:
     else:
         raise ValueError(f"unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
     return dataclasses.replace(base, **{s: s in on for s in SWITCHES})
-
-
-def generated_pair(seed: int = 0):
-    """Two overlapping views of a 1.9 m room corner (floor, two walls, a box), points every 8 mm
-    with 2 mm noise: (src (N, 3), tgt (M, 3)) float32 metres; 2.5 cm voxels leave about 24k + 17k
-    points, near the real redkitchen_0_5_regtr pair's 19k + 19k."""
-    rng = np.random.default_rng(seed)
-
-    def plane(origin, u, v, nu, nv):
-        a, b = np.meshgrid(np.linspace(0, 1, nu), np.linspace(0, 1, nv))
-        return origin + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
-
-    parts = [plane(np.zeros(3), [2.5, 0, 0], [0, 2.5, 0], 250, 250),          # floor
-             plane(np.zeros(3), [2.5, 0, 0], [0, 0, 2.5], 250, 250),          # wall y = 0
-             plane(np.zeros(3), [0, 2.5, 0], [0, 0, 2.5], 250, 250),          # wall x = 0
-             plane(np.array([0.9, 0.9, 0.6]), [0.6, 0, 0], [0, 0.6, 0], 60, 60),   # box top
-             plane(np.array([0.9, 0.9, 0.0]), [0.6, 0, 0], [0, 0, 0.6], 60, 60),   # box side
-             plane(np.array([0.9, 0.9, 0.0]), [0, 0.6, 0], [0, 0, 0.6], 60, 60)]   # box side
-    room = np.concatenate(parts) * 0.76 + rng.normal(0, 0.002, (sum(len(p) for p in parts), 3))  # 1.9 m room
-    src = room[room[:, 0] + room[:, 1] < 2.4]
-    tgt = room[room[:, 0] + room[:, 1] > 0.9]
-    # Tilt the room: planes lying on voxel boundaries would straddle two voxel layers.
-    a, b = np.radians(30.0), np.radians(20.0)
-    rot = (np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-           @ np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]]))
-    src, tgt = src @ rot.T, tgt @ rot.T
-    return src.astype(np.float32), tgt.astype(np.float32)
-
-
-def load_pair(data: Path, name: str):
-    """(src, tgt, description) of a real pair in data/pairs/<name>, or the generated pair."""
-    d = data / "pairs" / name
-    if (d / "src.npy").is_file() and (d / "tgt.npy").is_file():
-        return (np.load(d / "src.npy").astype(np.float32), np.load(d / "tgt.npy").astype(np.float32),
-                f"real 3DMatch pair {name}")
-    src, tgt = generated_pair()
-    return src, tgt, f"generated room-corner pair ({d} not found)"
 
 
 def make_pyramid(src, tgt, cfg: KPFCNConfig):
@@ -170,7 +134,8 @@ def main(argv=None):
     p.add_argument("--deterministic", action="store_true",
                    help="torch.use_deterministic_algorithms(True), as training runs with deterministic: true")
     p.add_argument("--pair", default="redkitchen_0_5_regtr", help="pair folder under <data>/pairs")
-    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="shared/data/3dmatch folder")
+    p.add_argument("--data", type=Path, default=shared_3dmatch(),
+                   help="shared/data/3dmatch folder (default: $RGM_SHARED_3DMATCH or ../shared beside the checkout)")
     p.add_argument("--json", type=str, default=None, help="write the results to this JSON file")
     args = p.parse_args(argv)
     if args.repeats < 1 or args.threads < 1:
@@ -181,7 +146,7 @@ def main(argv=None):
     import numba
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
     torch.use_deterministic_algorithms(args.deterministic)
-    src, tgt, desc = load_pair(args.data, args.pair)
+    src, tgt, desc = real_or_generated_pair(args.data, args.pair)
     print(f"input: {desc}, {len(src)} + {len(tgt)} points; {args.threads} threads; {args.clock} clock; "
           f"deterministic {args.deterministic}; median of {args.repeats} interleaved runs", flush=True)
     clock = time.perf_counter if args.clock == "wall" else time.thread_time
@@ -192,10 +157,7 @@ def main(argv=None):
                   deterministic=args.deterministic,
                   repeats=args.repeats, torch_version=torch.__version__, numba_version=numba.__version__,
                   machine=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), results=rows)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
-        print(f"wrote {args.json}")
+    write_json(args.json, result)
     return result
 
 

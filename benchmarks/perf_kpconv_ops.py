@@ -8,15 +8,18 @@ Batches are handled per element for the references that have no batch support.
 
 Inputs: a batch of 4 uniform clouds totalling 1M points; the two largest real full-resolution
 fragments in shared/data/3dmatch/pairs as one batch; the 4-level pyramid of a real pair voxelised at
-0.025 m. Each timing is the median of >= 5 runs after a warm-up (fewer with --quick); the Numba
-compile time is measured separately in a subprocess with an empty cache.
+0.025 m. Without the real pairs (a clone without ../shared; rgm_scene.paths.shared_3dmatch() says
+where they are looked for), generated room-corner clouds of similar sizes stand in for both
+(benchmarks/_common.py), and a line says which data was used. --scale shrinks every input (a smoke
+run: --quick --repeats 1 --scale 0.005). Each timing is the median of >= 5 runs after a warm-up
+(fewer with --quick); the Numba compile time is measured separately in a subprocess with an empty
+cache.
 
-    python benchmarks/perf_kpconv_ops.py [--quick] [--json out.json] [--data shared/data/3dmatch]
+    python benchmarks/perf_kpconv_ops.py [--quick] [--json out.json] [--data shared/data/3dmatch] [--scale 1]
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -31,9 +34,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks._common import (FULL_RES_SAMPLES, PAIR_SAMPLES, real_or_generated_pair,  # noqa: E402
+                               room_corner_pair, write_json)
 from kpconv.grid import grid_subsample  # noqa: E402
 from kpconv.neighbors import radius_neighbors  # noqa: E402
 from kpconv.pyramid import build_pyramid  # noqa: E402
+from rgm_scene.paths import shared_3dmatch  # noqa: E402
 
 DL0 = 0.025
 RADIUS_RATIO = 2.5
@@ -191,23 +197,50 @@ def grid_row(name, points, lengths, voxel, repeats, target_key):
 
 # ---------------------------------------------------------------- inputs
 def uniform_batch(rng, total=1_000_000, parts=4, side=2.0):
+    """(points (total, 3) float32 in a cube of ``side`` metres, lengths (parts,)): ``parts`` equal
+    clouds, uniform."""
+    total -= total % parts
     pts = (rng.random((total, 3)) * side).astype(np.float32)
     return pts, np.full(parts, total // parts, np.int64)
 
 
 def largest_full_fragments(data):
-    """The two largest distinct full-resolution fragments (by point count) among the pairs."""
+    """The two largest distinct full-resolution fragments (by point count) among the pairs:
+    (names, points (N, 3) float32 metres, lengths (2,)), or None when there are fewer than two."""
     frags = {}
-    for d in sorted((data / "pairs").iterdir()):
+    pairs = data / "pairs"
+    for d in sorted(pairs.iterdir()) if pairs.is_dir() else ():
         for which in ("src", "tgt"):
             f = d / f"{which}.npy"
             if f.exists():
                 a = np.load(f, mmap_mode="r")
                 if a.shape[0] > 100_000:  # the vox fragments have 15-25k points
                     frags.setdefault(a.shape[0], (f"{d.name}/{which}", f))
+    if len(frags) < 2:
+        return None
     top = [frags[k] for k in sorted(frags, reverse=True)[:2]]
     arrs = [np.load(f).astype(np.float32) for _, f in top]
     return [n for n, _ in top], np.concatenate(arrs), np.array([len(a) for a in arrs], np.int64)
+
+
+def _scaled(samples: int, scale: float) -> int:
+    # room_corner_pair's points grow with samples squared
+    return max(8, round(samples * scale ** 0.5))
+
+
+def full_res_input(data: Path, scale: float):
+    """(names, points (N, 3) float32 metres, lengths (2,), which data): the two largest real
+    full-resolution fragments, or a generated room-corner pair of about the same size (616k points
+    at scale 1) when the real ones are absent. The real fragments are never scaled."""
+    real = largest_full_fragments(data)
+    if real is not None:
+        names, pts, lengths = real
+        return names, pts, lengths, f"real full-resolution fragments {' + '.join(names)}"
+    samples = _scaled(FULL_RES_SAMPLES, scale)
+    src, tgt = room_corner_pair(seed=1, samples=samples)
+    return (["room-corner src", "room-corner tgt"], np.concatenate([src, tgt]), np.array([len(src), len(tgt)]),
+            f"generated full-resolution room-corner pair ({samples} samples per side; no real fragments "
+            f"over 100k points under {data / 'pairs'})")
 
 
 def compile_time():
@@ -242,12 +275,20 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="2 repeats instead of 5, no compile-time run")
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--json", type=Path, default=None, help="write timings and ratios to this file")
-    ap.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "3dmatch")
+    ap.add_argument("--data", type=Path, default=shared_3dmatch(),
+                    help="shared/data/3dmatch folder (default: $RGM_SHARED_3DMATCH or ../shared beside the "
+                         "checkout); generated clouds stand in when it has no pairs")
+    ap.add_argument("--scale", type=float, default=1.0,
+                    help="point counts of the uniform batch and of the generated clouds, times this")
     args = ap.parse_args(argv)
     repeats = args.repeats or (2 if args.quick else 5)
-    if not (args.data / "pairs").is_dir():
-        raise FileNotFoundError(f"real 3DMatch pairs not found under {args.data} (pass --data)")
+    if not 0 < args.scale <= 1:
+        ap.error(f"--scale must be in (0, 1], got {args.scale}")
     rng = np.random.default_rng(0)
+    names, f_pts, f_len, full_desc = full_res_input(args.data, args.scale)
+    src, tgt, pair_desc = real_or_generated_pair(args.data, "redkitchen_0_5_regtr",
+                                                 _scaled(PAIR_SAMPLES, args.scale))
+    print(f"data: {full_desc}; pyramid input: {pair_desc}", flush=True)
 
     # first call in this process (cache load or JIT), then the cold compile in a subprocess
     t0 = time.perf_counter()
@@ -259,16 +300,15 @@ def main(argv=None):
     cold = None if args.quick else compile_time()
 
     rows = []
-    u_pts, u_len = uniform_batch(rng)
-    rows.append(grid_row(f"grid 1M uniform (4 x 250k, 2 m cube) @ {DL0} m", u_pts, u_len, DL0, repeats, "grid_1m"))
-    names, f_pts, f_len = largest_full_fragments(args.data)
-    rows.append(grid_row(f"grid real full-res {'+'.join(names)} ({f_pts.shape[0]} pts) @ {DL0} m", f_pts, f_len,
+    u_pts, u_len = uniform_batch(rng, total=round(1_000_000 * args.scale))
+    u_name = f"{u_pts.shape[0] / 1e6:g}M uniform"
+    rows.append(grid_row(f"grid {u_name} ({len(u_len)} x {u_len[0]}, 2 m cube) @ {DL0} m", u_pts, u_len, DL0,
+                         repeats, "grid_1m"))
+    rows.append(grid_row(f"grid full-res {'+'.join(names)} ({f_pts.shape[0]} pts) @ {DL0} m", f_pts, f_len,
                          DL0, repeats, "grid_real"))
-    rows += neighbour_rows(f"1M uniform r={RADIUS_RATIO * DL0}", u_pts, u_pts, u_len, u_len, RADIUS_RATIO * DL0,
+    rows += neighbour_rows(f"{u_name} r={RADIUS_RATIO * DL0}", u_pts, u_pts, u_len, u_len, RADIUS_RATIO * DL0,
                            LIMITS[0], repeats, rng)
 
-    pair = args.data / "pairs" / "redkitchen_0_5_regtr"
-    src, tgt = np.load(pair / "src.npy").astype(np.float32), np.load(pair / "tgt.npy").astype(np.float32)
     p0, l0 = grid_subsample(np.concatenate([src, tgt]), np.array([len(src), len(tgt)]), DL0)
     t_pyr, pyr = timeit(lambda: build_pyramid(p0, l0, 4, DL0, RADIUS_RATIO, LIMITS), repeats)
     for l in range(4):
@@ -297,20 +337,18 @@ def main(argv=None):
             print(f"    agreement {k}: {v if isinstance(v, (str, list)) else f'{v:.4f}'}")
     pyr_met = t_pyr < TARGETS["pyramid_s"]
     all_met &= pyr_met
-    print(f"whole 4-level pyramid of redkitchen_0_5_regtr ({p0.shape[0]} pts, limits {LIMITS}): {t_pyr:.4f} s "
+    print(f"whole 4-level pyramid of the {pair_desc} ({p0.shape[0]} pts, limits {LIMITS}): {t_pyr:.4f} s "
           f"(target < {TARGETS['pyramid_s']} s) {'MET' if pyr_met else 'MISSED'}")
     print(f"first call in this process (Numba cache load or JIT): {first_call:.2f} s; "
           f"cold JIT compile (empty cache): {'skipped (--quick)' if cold is None else f'{cold:.2f} s'}")
-    print(f"KPFCN forward, one real pair on CPU: "
+    print(f"KPFCN forward, one pair on CPU: "
           f"{'not available' if t_fcn is None else f'{t_fcn:.3f} s'} ({fcn_note})")
     print(f"all targets met: {all_met}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(dict(
-            repeats=repeats, cpus=os.cpu_count(), rows=rows, pyramid_s=t_pyr, pyramid_met=pyr_met,
-            pyramid_points=int(p0.shape[0]), first_call_s=first_call, jit_compile_s=cold,
-            kpfcn_forward_s=t_fcn, kpfcn_note=fcn_note, targets=TARGETS, all_met=all_met), indent=2))
-        print(f"wrote {args.json}")
+    write_json(args.json, dict(
+        repeats=repeats, cpus=os.cpu_count(), data=full_desc, pyramid_data=pair_desc, scale=args.scale,
+        rows=rows, pyramid_s=t_pyr, pyramid_met=pyr_met, pyramid_points=int(p0.shape[0]),
+        first_call_s=first_call, jit_compile_s=cold, kpfcn_forward_s=t_fcn, kpfcn_note=fcn_note,
+        targets=TARGETS, all_met=all_met))
     return 0
 
 

@@ -1,7 +1,7 @@
 """Training throughput and inference time, each optimisation switchable, measured side by side.
 
     python benchmarks/perf_train.py                      # synthmatch.yaml: steps/s per variant
-    python benchmarks/perf_train.py --paper              # + configs/3dmatch.yaml on a real pair
+    python benchmarks/perf_train.py --paper              # + configs/3dmatch.yaml on one pair
     python benchmarks/perf_train.py --long 1500          # seconds per 300-step epoch over 1500 steps
 
 Variants: "before" switches every optimisation off (Hungarian inlier ratio at every step, pyramids
@@ -10,7 +10,9 @@ gather convolution and torch variance), "after" is the config as shipped, and "o
 optimisation alone on top of "before".
 Variants are run in turns (A B C A B C ...), so machine load hits them alike; the median seconds
 per step is reported with its ratio to "before". Training data: SynthMatch train split under
---data-root, generated small into a temporary folder when absent.
+--data-root, generated small into a temporary folder when absent. --paper times the real pair
+redkitchen_0_5_regtr of rgm_scene.paths.shared_3dmatch(), or a generated room-corner pair of
+similar size when that is absent (the line printed says which).
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ import copy
 import json
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,10 +29,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rgm_scene.checkpoint import load_checkpoint, load_model_weights
-from rgm_scene.config import load_config
-from rgm_scene.paths import CHECKOUT_DIR, default_checkpoint, default_synth_root, shared_3dmatch
-from rgm_scene.train import _datasets, epoch_indices, make_loader, start_state, train_step
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._common import PAIR_SAMPLES, real_or_generated_pair, write_json  # noqa: E402
+from rgm_scene.checkpoint import load_checkpoint, load_model_weights  # noqa: E402
+from rgm_scene.config import load_config  # noqa: E402
+from rgm_scene.paths import CHECKOUT_DIR, default_checkpoint, default_synth_root, shared_3dmatch  # noqa: E402
+from rgm_scene.train import _datasets, epoch_indices, make_loader, start_state, train_step  # noqa: E402
 
 CONFIGS = CHECKOUT_DIR / "configs"
 
@@ -118,22 +124,22 @@ def bench_long(cfg, train_set, steps, epoch_len, init=None):
     return [float(np.sum(t[k:k + epoch_len])) for k in range(0, steps, epoch_len)]
 
 
-def bench_paper_pair(workers):
-    """Paper width on a real pair: KPFCN forward, whole training step, inference of one pair."""
+def bench_paper_pair(workers, samples: int = PAIR_SAMPLES):
+    """Paper width on the real pair redkitchen_0_5_regtr, or on a generated room-corner pair of
+    similar size (``samples``, benchmarks/_common.py) without ../shared: KPFCN forward, the two
+    test-time passes, Soft2Hard and RANSAC of one pair."""
     from rgm_scene.network import RGMNetwork, collate_pairs
     from rgm_scene.pipeline import estimate, infer, match
     from rgm_scene.data.threedmatch import voxelize
 
-    d = shared_3dmatch() / "pairs" / "redkitchen_0_5_regtr"
-    if not d.is_dir():
-        return {"skipped": f"no real pair at {d}"}
+    src, tgt, data = real_or_generated_pair(shared_3dmatch(), "redkitchen_0_5_regtr", samples)
     cfg = load_config(CONFIGS / "3dmatch.yaml")
     torch.manual_seed(0)
     model = RGMNetwork(cfg)
-    src = voxelize(np.load(d / "src.npy"), cfg.data.voxel_size)
-    tgt = voxelize(np.load(d / "tgt.npy"), cfg.data.voxel_size)
+    src = voxelize(src, cfg.data.voxel_size)
+    tgt = voxelize(tgt, cfg.data.voxel_size)
     batch = collate_pairs([{"src": src, "tgt": tgt}], cfg)
-    out = {}
+    out = {"data": data}
     with torch.no_grad():
         model.backbone(batch.pyramid)
         t = []
@@ -163,7 +169,8 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--steps-per-round", type=int, default=10)
     ap.add_argument("--workers", type=int, default=1, help="loader workers of the variants that use them")
-    ap.add_argument("--paper", action="store_true", help="also time configs/3dmatch.yaml on a real pair")
+    ap.add_argument("--paper", action="store_true",
+                    help="also time configs/3dmatch.yaml on one pair (real, or generated without ../shared)")
     ap.add_argument("--long", type=int, default=0, help="also run this many steps and report s per epoch")
     ap.add_argument("--epoch-len", type=int, default=300)
     ap.add_argument("--threads", type=int, default=1,
@@ -206,10 +213,10 @@ def main(argv=None):
               + f" (max/min {max(per_epoch) / min(per_epoch):.2f})")
     if a.paper:
         report["paper_pair"] = bench_paper_pair(a.workers)
-        print("paper width (configs/3dmatch.yaml) on redkitchen_0_5:",
-              json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in report["paper_pair"].items()}))
-    if a.json:
-        a.json.write_text(json.dumps(report, indent=2))
+        print(f"paper width (configs/3dmatch.yaml) on the {report['paper_pair']['data']}:",
+              json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in report["paper_pair"].items()
+                          if k != "data"}))
+    write_json(a.json, report)
 
 
 if __name__ == "__main__":

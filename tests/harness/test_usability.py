@@ -198,3 +198,55 @@ def test_show_alignment_colours_the_lines_by_their_residual(monkeypatch):
     geometries = show_alignment(corr_src, tgt, corr_src, tgt, inlier_distance=0.1, title="t")
     assert windows == [geometries]
     assert np.allclose(np.asarray(geometries[2].colors), [INLIER_COLOUR, INLIER_COLOUR, OUTLIER_COLOUR])
+
+
+def _script(name: str):
+    """benchmarks/<name>.py loaded as a module (it is a script, not an installed module)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_common_pair_and_json(tmp_path, capsys):
+    import json
+
+    import numpy as np
+
+    from benchmarks._common import real_or_generated_pair, write_json
+
+    src, tgt, desc = real_or_generated_pair(tmp_path / "nothing", "redkitchen_0_5_regtr", samples=20)
+    again = real_or_generated_pair(tmp_path / "nothing", "redkitchen_0_5_regtr", samples=20)
+    assert desc.startswith("generated room-corner pair") and str(tmp_path / "nothing") in desc
+    assert src.dtype == tgt.dtype == np.float32 and src.shape[1] == tgt.shape[1] == 3
+    assert np.array_equal(src, again[0]) and np.array_equal(tgt, again[1])   # deterministic
+    write_json(tmp_path / "deep" / "r.json", {"a": 1})
+    write_json(None, {"never": "written"})
+    assert json.loads((tmp_path / "deep" / "r.json").read_text()) == {"a": 1}
+    assert capsys.readouterr().out == f"wrote {tmp_path / 'deep' / 'r.json'}\n"
+
+
+def test_perf_kpconv_ops_runs_without_the_shared_data(tmp_path, monkeypatch, capsys):
+    import json
+
+    monkeypatch.setenv("RGM_SHARED_3DMATCH", str(tmp_path / "no_shared"))
+    ops = _script("perf_kpconv_ops")
+    out = tmp_path / "ops.json"
+    assert ops.main(["--quick", "--repeats", "1", "--scale", "0.002", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    (line,) = [x for x in printed.splitlines() if x.startswith("data: ")]
+    assert "generated full-resolution room-corner pair" in line and "generated room-corner pair" in line
+    assert str(tmp_path / "no_shared") in line
+    res = json.loads(out.read_text())
+    assert res["data"].startswith("generated") and res["pyramid_data"].startswith("generated")
+    assert len(res["rows"]) == 2 + 2 + 8 and res["kpfcn_forward_s"] is not None
+
+
+def test_perf_train_paper_pair_runs_without_the_shared_data(tmp_path, monkeypatch):
+    monkeypatch.setenv("RGM_SHARED_3DMATCH", str(tmp_path / "no_shared"))
+    perf_train = _script("perf_train")
+    res = perf_train.bench_paper_pair(workers=0, samples=16)
+    assert res["data"].startswith("generated room-corner pair")
+    assert res["kpfcn_forward_s"] > 0 and res["whole_pair_s"] > 0

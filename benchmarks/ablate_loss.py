@@ -9,6 +9,7 @@ from pathlib import Path
 
 from rgm_scene.config import load_config
 from rgm_scene.evaluate import run_benchmark
+from rgm_scene.logs import command_logging
 from rgm_scene.protocol import SPLITS
 from rgm_scene.train import train
 
@@ -31,19 +32,20 @@ def main(argv=None):
 
     out = Path(a.out)
     summary = {}
-    for name, loss in LOSSES.items():
-        overrides = {"loss": dict(loss), "train": {"out_dir": str(out / f"train_{name}")}, "data": {}}
-        if a.epochs is not None:
-            overrides["train"]["epochs"] = a.epochs
-        if a.data_root:
-            overrides["data"]["root"] = a.data_root
-        cfg = load_config(a.config, overrides)
-        print(f"== training with the {name} loss ({loss})")
-        train(cfg, resume=True, max_steps=a.max_steps)
-        res = run_benchmark(a.split, a.bench_root or cfg.data.root, out / f"bench_{name}",
-                            checkpoint=Path(cfg.train.out_dir) / "last.pt", num_corr=a.num_corr,
-                            device=cfg.train.device, max_pairs=a.max_pairs, progress=False)
-        summary[name] = res["per_num_corr"]
+    with command_logging("ablate_loss"):   # the epochs and the inference summary of both runs on stderr
+        for name, loss in LOSSES.items():
+            overrides = {"loss": dict(loss), "train": {"out_dir": str(out / f"train_{name}")}, "data": {}}
+            if a.epochs is not None:
+                overrides["train"]["epochs"] = a.epochs
+            if a.data_root:
+                overrides["data"]["root"] = a.data_root
+            cfg = load_config(a.config, overrides)
+            print(f"== training with the {name} loss ({loss})")
+            train(cfg, resume=True, max_steps=a.max_steps)
+            res = run_benchmark(a.split, a.bench_root or cfg.data.root, out / f"bench_{name}",
+                                checkpoint=Path(cfg.train.out_dir) / "last.pt", num_corr=a.num_corr,
+                                device=cfg.train.device, max_pairs=a.max_pairs, progress=False)
+            summary[name] = res["per_num_corr"]
     (out / "ablate_loss.json").write_text(json.dumps(summary, indent=2))
     lines = [f"loss ablation on {a.split} (official RR scene-averaged; FMR/IR scene-averaged)",
              "| #corr | CE FMR | CE IR | CE RR | focal FMR | focal IR | focal RR |", "|---|---|---|---|---|---|---|"]

@@ -44,6 +44,7 @@ sys.path.insert(0, str(REPO))
 from kpconv.grid import grid_subsample  # noqa: E402
 from kpconv.neighbors import _radius_neighbors_torch, radius_neighbors  # noqa: E402
 from kpconv.neighbors_keops import keops_available, radius_neighbors_keops  # noqa: E402
+from rgm_scene.paths import shared_3dmatch  # noqa: E402
 
 DL0 = 0.025
 RADIUS_RATIO = 2.5
@@ -170,7 +171,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cpu", help="device of the keops and torch backends (cpu, cuda)")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "3dmatch"))
+    ap.add_argument("--data", default=str(shared_3dmatch()),
+                    help="shared/data/3dmatch folder (default: $RGM_SHARED_3DMATCH or ../shared beside the checkout)")
     ap.add_argument("--pair", default="redkitchen_0_5_regtr")
     ap.add_argument("--skip", nargs="*", default=[], choices=BACKENDS[1:], help="backends to leave out")
     ap.add_argument("--no-compile-time", action="store_true", help="skip the cold pykeops compile timing")

@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # real_pairs beside th
 
 from rgm_scene.config import ConfigError, load_config, parse_overrides  # noqa: E402
 from rgm_scene.evaluate import run_benchmark  # noqa: E402
+from rgm_scene.logs import command_logging  # noqa: E402
 from rgm_scene.paths import shared_3dmatch  # noqa: E402
 from rgm_scene.protocol import RR_THRESHOLD, SPLITS  # noqa: E402
 from rgm_scene.report import interval_note, pct_ci, summarise  # noqa: E402
@@ -205,29 +206,30 @@ def run(a) -> int:
                         "bench_root": str(bench_root), "real_root": str(a.real_root), "val_only": a.val_only,
                         "val_pairs": next(iter(cfgs.values())).train.val_max_pairs or "all"},
            "arms": {}}
-    for arm, cfg in cfgs.items():
-        print(f"== {arm}: {arm_overrides(arm)}")
-        try:
-            tr = train(cfg, resume=True, max_steps=a.max_steps)
-        except ValueError as exc:
-            raise ValueError(f"arm {arm}: {exc} (here: another --out, or delete {cfg.train.out_dir})") from None
-        entry = {"overrides": arm_overrides(arm), "train_dir": cfg.train.out_dir, "step": tr["step"],
-                 "val": val_figures(tr["history"])}
-        ckpt = tr["checkpoint"]
-        if not a.val_only:
-            entry["test"] = {}
-            for split in a.splits:
-                r = run_benchmark(split, bench_root, out / f"bench_{arm}" / split, checkpoint=ckpt,
-                                  num_corr=a.num_corr, device=cfg.train.device, max_pairs=a.max_pairs,
-                                  progress=False, log=lambda *_: None, replace_stale=True)
-                entry["test"][split] = r["per_num_corr"]
-            if pairs is None:
-                entry["real_pairs"] = {"skipped": real_skip}
-            else:
-                from real_pairs import rgm_registerer, score_real_pairs
-                rows = score_real_pairs(pairs, rgm_registerer(ckpt, cfg.train.device), "rgm", progress=False)
-                entry["real_pairs"] = real_pair_figures(rows)
-        res["arms"][arm] = entry
+    with command_logging("ablate_loss"):   # each arm's epochs and inference summary on stderr
+        for arm, cfg in cfgs.items():
+            print(f"== {arm}: {arm_overrides(arm)}")
+            try:
+                tr = train(cfg, resume=True, max_steps=a.max_steps)
+            except ValueError as exc:
+                raise ValueError(f"arm {arm}: {exc} (here: another --out, or delete {cfg.train.out_dir})") from None
+            entry = {"overrides": arm_overrides(arm), "train_dir": cfg.train.out_dir, "step": tr["step"],
+                     "val": val_figures(tr["history"])}
+            ckpt = tr["checkpoint"]
+            if not a.val_only:
+                entry["test"] = {}
+                for split in a.splits:
+                    r = run_benchmark(split, bench_root, out / f"bench_{arm}" / split, checkpoint=ckpt,
+                                      num_corr=a.num_corr, device=cfg.train.device, max_pairs=a.max_pairs,
+                                      progress=False, log=lambda *_: None, replace_stale=True)
+                    entry["test"][split] = r["per_num_corr"]
+                if pairs is None:
+                    entry["real_pairs"] = {"skipped": real_skip}
+                else:
+                    from real_pairs import rgm_registerer, score_real_pairs
+                    rows = score_real_pairs(pairs, rgm_registerer(ckpt, cfg.train.device), "rgm", progress=False)
+                    entry["real_pairs"] = real_pair_figures(rows)
+            res["arms"][arm] = entry
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablate_loss.json").write_text(json.dumps(res, indent=2))
     table = format_tables(res)

@@ -98,7 +98,7 @@ def score_real_pairs(pairs: Sequence[RealPair], register: Register, method: str,
     """One row per pair and seed, its scene the pair's name (the summary's "scenes" are pairs):
     official RR against gt.log / gt.info, IR in the files' frames, correspondence RMSE (metres)."""
     rows = []
-    for p in tqdm(pairs, desc="real pairs", disable=not progress):
+    for p in tqdm(pairs, desc="real pairs", disable=None if progress else True, leave=False):
         for seed in seeds:
             T, src_c, tgt_c, seconds = register(p.src, p.tgt, seed)
             corr_rmse = correspondence_rmse(p.src, p.tgt, np.eye(4) if T is None else T, p.T_gt, corr_radius)
@@ -114,7 +114,9 @@ def score_real_pairs(pairs: Sequence[RealPair], register: Register, method: str,
     return rows
 
 
-def main(argv=None) -> int:
+def main(argv=None, progress: bool = True) -> int:
+    """The command; ``progress=False`` (or --no-progress) hides the bar, which is also hidden when
+    stderr is not a terminal."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=shared_3dmatch(),
                     help="shared/data/3dmatch folder (default: $RGM_SHARED_3DMATCH or ../shared beside the checkout)")
@@ -129,7 +131,9 @@ def main(argv=None) -> int:
     ap.add_argument("--corr-radius", type=float, default=CORR_RADIUS,
                     help="ground-truth correspondence radius of the correspondence RMSE (metres)")
     ap.add_argument("--json", type=Path, default=None, help="write per-pair rows here")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    progress = progress and not args.no_progress
 
     try:
         pairs = load_real_pairs(args.root)
@@ -140,7 +144,8 @@ def main(argv=None) -> int:
         register = rgm_registerer(args.checkpoint, args.device)
     else:
         register = fpfh_registerer(args.voxel_size, args.max_iteration, not args.no_mutual, args.confidence)
-    rows = score_real_pairs(pairs, register, args.method, args.seeds, args.corr_radius, log=tqdm.write)
+    rows = score_real_pairs(pairs, register, args.method, args.seeds, args.corr_radius, log=tqdm.write,
+                            progress=progress)
     summary = summarise(rows)
     setting = (f"method {args.method}" + (f" ({args.checkpoint})" if args.method == "rgm" else
                f", voxel {args.voxel_size} m, max_iteration {args.max_iteration}, confidence "

@@ -735,7 +735,6 @@ def trash_bin(rng) -> Item:
 def bag(rng) -> Item:
     m = blob(rng, _u(rng, 0.12, 0.25), 10, 4, 0.25)
     v = m.vertices
-    w, d = float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1]))
     m = m.moved(None, (-(v[:, 0].max() + v[:, 0].min()) / 2, -v[:, 1].min(), 0))
     return _make("bag", [m])
 

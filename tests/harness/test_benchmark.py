@@ -53,7 +53,7 @@ def test_outputs_and_cache_reuse(setup, tmp_path):
 
 
 def test_interrupted_run_resumes_to_the_same_results(setup, tmp_path, monkeypatch):
-    ref = _run(setup, tmp_path / "ref")
+    _run(setup, tmp_path / "ref")
     real = evaluate.infer
     calls = {"n": 0}
 

@@ -99,7 +99,6 @@ def test_ddp_two_cpu_processes_keep_equal_weights(tiny_root, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     w0 = torch.load(dump / "rank0.pt", weights_only=True)
     w1 = torch.load(dump / "rank1.pt", weights_only=True)
-    init = torch.load(dump / "rank0.pt", weights_only=True)
     assert w0.keys() == w1.keys()
     for k in w0:
         assert torch.equal(w0[k], w1[k]), k

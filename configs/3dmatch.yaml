@@ -43,6 +43,13 @@ matching:
   ransac_distance: 0.05
   ransac_max_iteration: 50000
   test_time_iterations: 2
+  # Beyond the paper: point-to-plane ICP after RANSAC. This is pipeline.register's default; the
+  # benchmark follows its --method (rgm or rgm+icp), rgm-register refines unless --no-refine.
+  refine: none                 # none | icp
+  # 6, 3, 1.5 input voxels (0.025 m): the coarse stage reaches 1.5 superpoint spacings (0.1 m), the
+  # error of a superpoint-based estimate; the fine one is 1.5 voxels, about the cloud's point spacing.
+  icp_distances: [0.15, 0.075, 0.0375]   # metres, coarse to fine, one ICP stage each
+  icp_max_iteration: 30        # per stage
 data:
   root: data/3dmatch    # Predator layout: train.pkl / val.pkl pair lists beside <scene>/cloud_bin_<k>.*
   train_split: train

@@ -6,6 +6,7 @@ declared type, so a typo in a YAML file is an error naming the key instead of a 
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +19,19 @@ from kpconv.config import KPFCNConfig as BackboneConfig
 
 class ConfigError(ValueError):
     """A configuration file or dict that does not match the schema."""
+
+
+REFINEMENTS = ("none", "icp")
+# ICP's coarse-to-fine correspondence distances in input voxels: 6 voxels is 1.5 superpoint
+# spacings (superpoints sit 4 voxels apart), the order of a superpoint-based RANSAC estimate's
+# error; 1.5 voxels is about a voxelised cloud's point spacing, below which many points of one scan
+# have no partner on the other.
+ICP_DISTANCE_VOXELS = (6.0, 3.0, 1.5)
+
+
+def default_icp_distances(voxel_size: float) -> List[float]:
+    """ICP_DISTANCE_VOXELS in metres for clouds voxelised at ``voxel_size`` metres."""
+    return [round(f * voxel_size, 6) for f in ICP_DISTANCE_VOXELS]
 
 
 @dataclass
@@ -61,6 +75,13 @@ class MatchingConfig:
     ransac_distance: float = 0.05     # metres
     ransac_max_iteration: int = 50000
     test_time_iterations: int = 2
+    # Beyond the paper: none | icp (point-to-plane ICP from the RANSAC estimate, rgm_scene.refine).
+    # The benchmark's method label decides it there (rgm vs rgm+icp), so the paper's figures stay apart.
+    refine: str = "none"
+    # Metres, coarse to fine: one ICP stage per distance, each from the previous result. The default
+    # is ICP_DISTANCE_VOXELS x the default 0.025 m voxel.
+    icp_distances: List[float] = field(default_factory=lambda: default_icp_distances(0.025))
+    icp_max_iteration: int = 30       # per stage
 
 
 @dataclass
@@ -138,6 +159,15 @@ class Config:
                "must be 'torch' or 'open3d'")
         _check(self.matching.ransac_distance > 0, "matching.ransac_distance", "must be > 0")
         _check(self.matching.test_time_iterations >= 1, "matching.test_time_iterations", "must be >= 1")
+        _check(self.matching.refine in REFINEMENTS, "matching.refine",
+               f"must be one of {', '.join(REFINEMENTS)}, got {self.matching.refine!r}")
+        d = self.matching.icp_distances
+        _check(len(d) > 0, "matching.icp_distances", "must list at least one distance (metres)")
+        _check(all(math.isfinite(v) and v > 0 for v in d), "matching.icp_distances",
+               f"must be positive metres, got {d}")
+        _check(all(a >= b for a, b in zip(d, d[1:])), "matching.icp_distances",
+               f"must run coarse to fine (non-increasing), got {d}")
+        _check(self.matching.icp_max_iteration >= 1, "matching.icp_max_iteration", "must be >= 1")
         _check(self.backbone.first_subsampling_dl > 0, "backbone.first_subsampling_dl", "must be > 0")
         _check(self.backbone.norm in ("instance", "group", "batch"), "backbone.norm",
                "must be instance, group or batch")
@@ -221,13 +251,21 @@ LEGACY_DEFAULTS = {
 
 def upgrade_legacy(data: dict) -> dict:
     """A copy of a stored config dict (as in a checkpoint) with the keys of LEGACY_DEFAULTS that it
-    lacks filled in with their legacy values; keys it has are kept. For stored configs only: YAML
-    files must spell out every key."""
+    lacks filled in with their legacy values, and matching.icp_distances, if absent, scaled to its
+    data.voxel_size; keys it has are kept. For stored configs only: YAML files must spell out every
+    key."""
     out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for section, values in LEGACY_DEFAULTS.items():
         if isinstance(out.setdefault(section, {}), dict):
             for key, value in values.items():
                 out[section].setdefault(key, value)
+    # ICP came later than every stored config: its distances follow the checkpoint's own voxel, so
+    # refining with the shipped 0.05 m model does not use the 0.025 m defaults.
+    data_section = out.get("data")
+    voxel = data_section.get("voxel_size") if isinstance(data_section, dict) else None
+    if isinstance(out["matching"], dict) and isinstance(voxel, (int, float)) and not isinstance(voxel, bool) \
+            and voxel > 0:
+        out["matching"].setdefault("icp_distances", default_icp_distances(float(voxel)))
     return out
 
 

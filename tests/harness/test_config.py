@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from rgm_scene.config import ConfigError, load_config
+from rgm_scene.config import ConfigError, default_icp_distances, load_config
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
@@ -18,6 +18,10 @@ def test_shipped_configs_load(name):
     assert cfg.head.sinkhorn_slack == "rpm" and cfg.loss.supervise_slack is False
     assert cfg.matching.min_score == 0.0
     assert 0.0 <= cfg.loss.ignore_radius <= cfg.loss.gt_match_radius
+    # Refinement is off by default (the paper's protocol); its distances follow the config's voxel.
+    assert cfg.matching.refine == "none"
+    assert cfg.matching.icp_distances == default_icp_distances(cfg.data.voxel_size)
+    assert cfg.matching.icp_distances[-1] == pytest.approx(1.5 * cfg.data.voxel_size)
 
 
 def test_paper_settings():
@@ -74,7 +78,9 @@ def test_wrong_type_and_value(tmp_path):
 
 
 @pytest.mark.parametrize("section,key", [("head", "sinkhorn_slack"), ("loss", "supervise_slack"),
-                                         ("loss", "ignore_radius"), ("matching", "min_score")])
+                                         ("loss", "ignore_radius"), ("matching", "min_score"),
+                                         ("matching", "refine"), ("matching", "icp_distances"),
+                                         ("matching", "icp_max_iteration")])
 def test_new_keys_are_required_in_yaml(tmp_path, section, key):
     # The legacy values fill in only for stored checkpoint configs, never for a YAML file.
     d = _base()
@@ -87,12 +93,35 @@ def test_new_keys_are_required_in_yaml(tmp_path, section, key):
                                                ("loss", "ignore_radius", -0.1),
                                                ("loss", "supervise_slack", "yes"),
                                                ("matching", "min_score", 1.0),
-                                               ("matching", "min_score", -0.01)])
+                                               ("matching", "min_score", -0.01),
+                                               ("matching", "refine", "gicp"),
+                                               ("matching", "refine", True),
+                                               ("matching", "icp_distances", []),
+                                               ("matching", "icp_distances", [0.1, -0.05]),
+                                               ("matching", "icp_distances", [0.05, 0.1]),
+                                               ("matching", "icp_distances", 0.1),
+                                               ("matching", "icp_max_iteration", 0)])
 def test_new_keys_are_validated(tmp_path, section, key, value):
     d = _base()
     d[section][key] = value
-    with pytest.raises(ConfigError, match=f"{section}.{key}"):
+    with pytest.raises(ConfigError, match=f"{section}.{key}") as err:
         load_config(_write(tmp_path, d))
+    assert "\n" not in str(err.value)
+
+
+def test_stored_config_without_icp_keys_gets_distances_for_its_voxel():
+    # Checkpoints predate refinement: their ICP distances follow their own voxel, not 0.025 m.
+    from rgm_scene.checkpoint import config_from_checkpoint
+    from rgm_scene.config import Config, to_dict
+
+    stored = to_dict(Config())
+    stored["data"]["voxel_size"] = 0.05
+    for key in ("refine", "icp_distances", "icp_max_iteration"):
+        del stored["matching"][key]
+    cfg = config_from_checkpoint({"config": stored})
+    assert cfg.matching.refine == "none" and cfg.matching.icp_distances == [0.3, 0.15, 0.075]
+    stored["matching"]["icp_distances"] = [0.2]
+    assert config_from_checkpoint({"config": stored}).matching.icp_distances == [0.2]
 
 
 def test_missing_file(tmp_path):

@@ -110,6 +110,18 @@ def weighted_svd_torch(src: torch.Tensor, tgt: torch.Tensor, weights: Optional[t
 # ----------------------------------------------------------------------------------------------
 # RANSAC
 # ----------------------------------------------------------------------------------------------
+def count_inliers(src_pts, tgt_pts, T: Optional[np.ndarray], distance: float) -> int:
+    """How many correspondences (src_pts (K, 3), tgt_pts (K, 3), metres) T (4, 4) src -> tgt maps
+    closer than ``distance`` metres to their partner: strictly closer, as RANSAC counts. 0 when T
+    is None (no estimate) or K is 0."""
+    X, Y = _to_numpy64(src_pts), _to_numpy64(tgt_pts)
+    if T is None or len(X) == 0:
+        return 0
+    T = np.asarray(T, dtype=np.float64)
+    r = X @ T[:3, :3].T + T[:3, 3] - Y
+    return int(np.count_nonzero((r * r).sum(1) < float(distance) ** 2))
+
+
 def ransac(src_pts, tgt_pts, distance: float = 0.05, max_iteration: int = 50000, seed: int = 0,
            backend: str = "torch", confidence: float = 0.999, ransac_n: int = 3,
            device=None) -> np.ndarray:

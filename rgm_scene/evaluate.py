@@ -5,7 +5,8 @@ iterations) and caches each pair's :class:`~rgm_scene.pipeline.PairOutput` in
 ``<out>/cache/<scene>/<i>_<j>.npz`` (entries below CACHE_FLOOR stored as 0). Stage 2 (Soft2Hard,
 top-k, RANSAC, metrics) reads only the cache, so another tau or top-k reruns in seconds. Every row
 is appended to ``pairs.jsonl`` as it is made, so an interrupted run resumes where it stopped. The
-tau and top-k of stage 2 act on the final matrix; the pre-alignment always uses the config's tau.
+tau and top-k of stage 2 act on the kept pass's matrix (the test-time guard, ``pipeline.infer``,
+chooses which pass is cached); the pre-alignment and the guard always use the config's tau.
 """
 from __future__ import annotations
 
@@ -32,8 +33,8 @@ from rgm_scene.report import (PairRow, RowKey, format_table, score_pair, summari
                               write_outputs)
 
 
-CACHE_FORMAT = 2      # PairOutput.to_npz's layout; an older cache is stale
-RESULTS_VERSION = 2   # bump with any code change that alters a per-pair number: old rows become stale
+CACHE_FORMAT = 3      # PairOutput.to_npz's layout (3: guarded passes, pass_kept); an older cache is stale
+RESULTS_VERSION = 3   # bump with any code change that alters a per-pair number: old rows become stale
 
 
 @dataclass
@@ -191,9 +192,9 @@ def register_from_cache(run: BenchmarkRun, tau: float, num_corr: Sequence[int]) 
                     by_count[len(corr)] = (estimate(corr, run.cfg.matching, pair_seed(rec)),
                                            time.perf_counter() - t1)
                 T, t_ransac = by_count[len(corr)]
-                seconds = {"data": meta["t_data"], "network": pair.t_network, "soft2hard": t_s2h,
-                           "ransac": t_ransac}
-                row = score_pair(rec, "rgm", tau, k, T, corr.src, corr.tgt, seconds)
+                seconds = {"data": meta["t_data"], "network": pair.t_network, "prealign": pair.t_prealign,
+                           "soft2hard": t_s2h, "ransac": t_ransac}
+                row = score_pair(rec, "rgm", tau, k, T, corr.src, corr.tgt, seconds, pass_kept=pair.pass_kept)
                 row.identity = ident
                 if run.export_corr:
                     export_correspondences(run.out_dir, rec, str(k), corr.src, corr.tgt, corr.scores, T)
@@ -421,8 +422,10 @@ def _results(split, method, tau, checkpoint, run: BenchmarkRun, per_setting) -> 
     used = [r for rows in per_setting.values() for r in rows]
     timing = timing_summary(used)
     if method == "rgm" and used:
-        # A whole pair = data + network (once) + Soft2Hard + RANSAC for one num-corr setting.
-        timing["total_one_num_corr"] = sum(timing.get(k, 0.0) for k in ("data", "network", "soft2hard", "ransac"))
+        # A whole pair = data + network (every pass) + the test-time RANSAC + Soft2Hard + RANSAC for
+        # one num-corr setting.
+        timing["total_one_num_corr"] = sum(timing.get(k, 0.0) for k in
+                                           ("data", "network", "prealign", "soft2hard", "ransac"))
     m = run.cfg.matching
     return {"split": split, "method": method, "tau": tau, "benchmark_root": str(run.benchmark_root),
             "fragments_root": str(run.fragments_root),

@@ -6,8 +6,9 @@
     estimate (RANSAC)                     -> (4, 4) transform, or None with fewer than 3 matches
 
 Test-time iterations: a pass registers with the config's tau and every hard match, moves src by the
-estimate and runs the network again; the returned matrix is the last pass's, with its src nodes
-mapped back to the original src frame.
+estimate and runs the network again. A later pass is kept only if its estimate has at least as many
+RANSAC inliers as the kept one's (see :func:`infer`); the returned matrix is the kept pass's, with
+its src nodes mapped back to the original src frame.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ import torch
 from rgm_scene.config import Config, MatchingConfig
 from rgm_scene.data.threedmatch import voxelize
 from rgm_scene.data.transforms import apply_transform, check_cloud
-from rgm_scene.estimators import ransac
+from rgm_scene.estimators import count_inliers, ransac
 from rgm_scene.matching import soft2hard
 
 CACHE_FLOOR = 1e-5          # soft-matrix entries below this are cached as exactly 0
@@ -37,14 +38,18 @@ class PairOutput:
 
     C (n, m) float32: the soft matrix C~ without its slack row and column. src_nodes (n, 3) float32
     metres in the original src frame; tgt_nodes (m, 3). T_init (4, 4) float64: the pre-alignment
-    the last pass ran on (identity after one pass). passes: network passes run; t_network: seconds.
+    the kept pass ran on (identity for pass 1). passes: network passes run; pass_kept: the pass
+    (1-based) these come from; t_network: seconds in the network (all passes); t_prealign: seconds
+    of the test-time Soft2Hard + RANSAC between and after passes (pre-alignment and guard).
     """
     C: np.ndarray
     src_nodes: np.ndarray
     tgt_nodes: np.ndarray
     T_init: np.ndarray = field(default_factory=lambda: np.eye(4))
     passes: int = 1
+    pass_kept: int = 1
     t_network: float = 0.0
+    t_prealign: float = 0.0
 
     @classmethod
     def from_batch(cls, out: dict, b: int) -> "PairOutput":
@@ -66,7 +71,8 @@ class PairOutput:
                 np.savez_compressed(fh, rows=rows.astype(np.int32), cols=cols.astype(np.int32),
                                     vals=self.C[rows, cols].astype(np.float32), shape=np.array(self.C.shape),
                                     src_nodes=self.src_nodes, tgt_nodes=self.tgt_nodes, T_init=self.T_init,
-                                    passes=np.array(self.passes), t_network=np.array(self.t_network),
+                                    passes=np.array(self.passes), pass_kept=np.array(self.pass_kept),
+                                    t_network=np.array(self.t_network), t_prealign=np.array(self.t_prealign),
                                     meta=np.array(json.dumps(meta)))
             os.replace(tmp, path)
         except BaseException:
@@ -81,7 +87,8 @@ class PairOutput:
                 C = np.zeros(tuple(z["shape"]), dtype=np.float32)
                 C[z["rows"], z["cols"]] = z["vals"]
                 pair = cls(C=C, src_nodes=z["src_nodes"], tgt_nodes=z["tgt_nodes"], T_init=z["T_init"],
-                           passes=int(z["passes"]), t_network=float(z["t_network"]))
+                           passes=int(z["passes"]), pass_kept=int(z["pass_kept"]),
+                           t_network=float(z["t_network"]), t_prealign=float(z["t_prealign"]))
                 return pair, json.loads(str(z["meta"]))
         except Exception as exc:
             raise ValueError(f"cache file {path} is unreadable ({exc}); delete it to recompute") from None
@@ -153,24 +160,51 @@ def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device) -
 
 @torch.no_grad()
 def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: int = 0) -> PairOutput:
-    """The network with ``cfg.matching.test_time_iterations`` passes on a voxelised pair (src (N, 3),
-    tgt (M, 3) float32 metres); a pass with fewer than 3 hard matches ends the loop."""
+    """The network with up to ``cfg.matching.test_time_iterations`` guarded passes on a voxelised
+    pair (src (N, 3), tgt (M, 3) float32 metres).
+
+    Pass 1 runs on src as given, each later pass on src moved by the kept pass's estimate. A pass's
+    estimate is the pre-alignment's: Soft2Hard at the config's tau on every hard match (no top-k),
+    then RANSAC (the config's backend, distance and iterations, ``seed``) on those matches with the
+    src nodes mapped back to the original src frame. Its score: how many of those matches the
+    estimate brings within matching.ransac_distance, counted in that original frame. The guard: a
+    later pass replaces the kept one only if its score is at least the kept one's (a tie keeps the
+    later pass, as the paper, which always keeps the last). A rejected pass ends the loop (a further
+    pass would run on the same pre-alignment again), as does a kept pass with fewer than 3 hard
+    matches (no estimate to pre-align with). With one iteration no estimate is made.
+
+    Returns the kept pass's PairOutput (its src nodes in the original frame, its T_init, pass_kept
+    1-based, passes run). The benchmark caches exactly this and re-runs Soft2Hard / top-k / RANSAC
+    at its own tau and num_corr on the kept matrix: the guard chooses which pass's matrix (and
+    T_init) is cached, not the final estimate.
+    """
     model.eval()
+    m = cfg.matching
+    iters = m.test_time_iterations
     T_acc = np.eye(4)
-    iters = cfg.matching.test_time_iterations
-    t_net = 0.0
+    kept, kept_score, pass_kept = None, -1, 1
+    t_net = t_pre = 0.0
     for it in range(iters):
         pair = network_pass(model, apply_transform(src, T_acc), tgt, cfg, device)
         t_net += pair.t_network
-        if it == iters - 1:
+        pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_acc))
+        pair.T_init = T_acc
+        if iters == 1:
+            kept = pair
             break
-        T = estimate(match(pair, cfg.matching), cfg.matching, seed)
+        t0 = time.perf_counter()
+        corr = match(pair, m)
+        T = estimate(corr, m, seed)
+        score = count_inliers(corr.src, corr.tgt, T, m.ransac_distance)
+        t_pre += time.perf_counter() - t0
+        if kept is not None and score < kept_score:
+            break
+        kept, kept_score, pass_kept = pair, score, it + 1
         if T is None:
-            break  # nothing to pre-align with: this pass stands
-        T_acc = T @ T_acc
-    pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_acc))
-    pair.T_init, pair.passes, pair.t_network = T_acc, it + 1, t_net
-    return pair
+            break
+        T_acc = T
+    kept.passes, kept.pass_kept, kept.t_network, kept.t_prealign = it + 1, pass_kept, t_net, t_pre
+    return kept
 
 
 def register(model, src_full: np.ndarray, tgt_full: np.ndarray, cfg: Config, device, seed: int = 0,

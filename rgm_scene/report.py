@@ -38,7 +38,8 @@ class PairRow:
     success: counted and rmse <= RR_THRESHOLD; RRE degrees, RTE metres (None without estimate);
     transform: row-major 4x4 (None: failed); corr_rmse: RMSE of ground-truth point correspondences
     (the seed paper's RR, where the points are known); seconds: per stage; identity: digest of
-    everything the row depends on (settings, checkpoint, data), so a stale row is never reused."""
+    everything the row depends on (settings, checkpoint, data), so a stale row is never reused;
+    pass_kept: RGM's test-time pass (1-based) whose matrix the row used (None for FPFH)."""
     scene: str
     i: int
     j: int
@@ -56,6 +57,7 @@ class PairRow:
     corr_rmse: Optional[float] = None
     seconds: Dict[str, float] = field(default_factory=dict)
     identity: str = ""
+    pass_kept: Optional[int] = None
 
     @property
     def key(self) -> RowKey:
@@ -78,14 +80,16 @@ class PairRow:
 
 def score_pair(rec, method: str, tau: Optional[float], num_corr, T_est: Optional[np.ndarray],
                src_corr: np.ndarray, tgt_corr: np.ndarray, seconds: Optional[dict] = None,
-               corr_rmse: Optional[float] = None) -> PairRow:
+               corr_rmse: Optional[float] = None, pass_kept: Optional[int] = None) -> PairRow:
     """The row of one registration of benchmark record ``rec`` (a PairRecord with transform and
-    information); T_est (4, 4) or None (failure); src_corr / tgt_corr (K, 3) metres."""
+    information); T_est (4, 4) or None (failure); src_corr / tgt_corr (K, 3) metres; pass_kept:
+    the test-time pass the correspondences came from (RGM only)."""
     T_gt = rec.transform
     status = rr_eligibility(rec)
     row = PairRow(scene=rec.scene, i=rec.i, j=rec.j, method=method, tau=tau, num_corr=num_corr,
                   IR=inlier_ratio(src_corr, tgt_corr, T_gt), n_corr=int(len(src_corr)), rr=status,
-                  success=False, corr_rmse=corr_rmse, seconds=dict(seconds or {}))
+                  success=False, corr_rmse=corr_rmse, seconds=dict(seconds or {}),
+                  pass_kept=None if pass_kept is None else int(pass_kept))
     if T_est is not None:
         T_est = np.asarray(T_est, dtype=np.float64)
         row.transform = T_est.reshape(-1).tolist()
@@ -105,7 +109,8 @@ def _mean(values) -> Optional[float]:
 def summarise(rows: Sequence[PairRow]) -> dict:
     """FMR, IR, RR (official), RRE/RTE of one setting's rows, per scene (in order of appearance)
     and overall: scene-averaged (``FMR``, ``IR``, ``RR``) and pair-averaged (``*_pair_averaged``).
-    FMR / IR count every pair; RR only 'counted' rows; RRE / RTE average the successes."""
+    FMR / IR count every pair; RR only 'counted' rows; RRE / RTE average the successes;
+    ``pass_kept``: {pass: pairs} over the rows that record one (RGM's test-time guard)."""
     scenes: Dict[str, List[PairRow]] = {}
     for r in rows:
         scenes.setdefault(r.scene, []).append(r)
@@ -132,6 +137,8 @@ def summarise(rows: Sequence[PairRow]) -> dict:
         "n_pairs_all": len(rows),
         "mean_n_corr": float(np.mean([r.n_corr for r in rows])),
         "zero_information_pairs": [[r.scene, r.i, r.j] for r in rows if r.rr == "zero_information"],
+        "pass_kept": {str(p): sum(r.pass_kept == p for r in rows)
+                      for p in sorted({r.pass_kept for r in rows if r.pass_kept is not None})},
         "per_scene": per_scene,
     }
 
@@ -205,10 +212,14 @@ def format_table(results: dict, markdown: bool = False) -> str:
              _cm(r["RTE"]), str(r["n_pairs"])] for k, r in results["per_num_corr"].items()]
     lines = _lay_out(title, head, rows, markdown)
     sep = "\n" if markdown else ""
-    zero = next(iter(results["per_num_corr"].values()))["zero_information_pairs"]
+    first = next(iter(results["per_num_corr"].values()))
+    zero = first["zero_information_pairs"]
     if zero:
         lines.append(f"{sep}Excluded from RR (all-zero gt.info matrix): "
                      + ", ".join(f"{s} {i}-{j}" for s, i, j in zero))
+    if first.get("pass_kept"):
+        lines.append(f"{sep}Test-time pass kept by the inlier guard: "
+                     + ", ".join(f"pass {p} on {n} pairs" for p, n in first["pass_kept"].items()))
     t = results.get("timing_s_per_pair", {})
     if t:
         lines.append(sep + "Seconds per pair: " + ", ".join(f"{k} {v:.3f}" for k, v in t.items()))

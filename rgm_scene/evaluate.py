@@ -132,12 +132,15 @@ def cache_path(out_dir: Path, rec: PairRecord) -> Path:
     return Path(out_dir) / "cache" / rec.scene / f"{rec.i}_{rec.j}.npz"
 
 
-def run_inference(run: BenchmarkRun, model, device, rank: int = 0, world: int = 1) -> None:
-    """Stage 1 for this rank's share of the records (every world-th), skipping cached pairs."""
+def run_inference(run: BenchmarkRun, model, device, rank: int = 0, world: int = 1,
+                  stale: Optional[Dict[tuple, str]] = None) -> None:
+    """Stage 1 for this rank's share of the records (every world-th), skipping cached pairs.
+    ``stale``: :func:`stale_records`' answer if the caller has it (each cache file is read once)."""
+    stale = stale_records(run) if stale is None else stale
     for rec in _progress(run.records[rank::world], "inference", run):
         path = cache_path(run.out_dir, rec)
-        data_id = pair_data_identity(run, rec, ground_truth=False)
-        if path.is_file() and _cached_data_identity(path) == data_id:
+        data_id = stale.get((rec.scene, rec.i, rec.j))
+        if data_id is None:
             run.stats.pairs_from_cache += 1
             continue
         t0 = time.perf_counter()
@@ -159,10 +162,15 @@ def _cached_data_identity(path: Path) -> Optional[str]:
         return None
 
 
-def _cache_complete(run: BenchmarkRun) -> bool:
-    return all(cache_path(run.out_dir, r).is_file()
-               and _cached_data_identity(cache_path(run.out_dir, r)) == pair_data_identity(run, r, False)
-               for r in run.records)
+def stale_records(run: BenchmarkRun) -> Dict[tuple, str]:
+    """{(scene, i, j): data digest} of the records whose cache file is missing, cut or made from
+    other fragment files; every cache file is opened once."""
+    stale = {}
+    for r in run.records:
+        data_id = pair_data_identity(run, r, ground_truth=False)
+        if _cached_data_identity(cache_path(run.out_dir, r)) != data_id:  # None for a missing file
+            stale[(r.scene, r.i, r.j)] = data_id
+    return stale
 
 
 def register_from_cache(run: BenchmarkRun, tau: float, num_corr: Sequence[int]) -> Dict[RowKey, PairRow]:
@@ -293,8 +301,9 @@ def rgm_rows(run: BenchmarkRun, tau: float, num_corr: Sequence[int], model, devi
              rank: int = 0, world: int = 1) -> Optional[Dict[str, List[PairRow]]]:
     """RGM rows per top-k; None on ranks other than 0 (they only share the inference)."""
     t0 = time.perf_counter()
-    if not _cache_complete(run):
-        run_inference(run, model, device, rank, world)
+    stale = stale_records(run)
+    if stale:
+        run_inference(run, model, device, rank, world, stale)
     else:
         run.stats.pairs_from_cache += len(run.records)
     runtime.finish_distributed()  # every rank's share is cached; registration runs on rank 0 alone

@@ -10,7 +10,7 @@ import sys
 from typing import Callable, NoReturn
 
 from rgm_scene.paths import default_checkpoint, default_synth_root
-from rgm_scene.protocol import METHODS, SPLITS
+from rgm_scene.protocol import METHODS, SPLITS, split_method
 
 DEFAULT_CHECKPOINT = str(default_checkpoint())
 DEFAULT_SYNTH_ROOT = str(default_synth_root())
@@ -122,7 +122,9 @@ def benchmark_parser() -> Parser:
                    help=f"folder with <split>/<scene>/gt.log and <scene>/cloud_bin_<k>.*; "
                         f"default {DEFAULT_SYNTH_ROOT} for the Synth splits")
     p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="model checkpoint (method rgm)")
-    p.add_argument("--method", default="rgm", choices=METHODS)
+    p.add_argument("--method", default="rgm", choices=METHODS,
+                   help="rgm / fpfh: the paper's protocol; rgm+icp / fpfh+icp: the same refined by "
+                        "point-to-plane ICP (matching.icp_distances), results under <out>/<method>/")
     p.add_argument("--config", default=None,
                    help="YAML whose matching/data sections override the checkpoint's (RANSAC settings)")
     p.add_argument("--tau", type=unit_interval, default=None, help="Soft2Hard threshold (default: config, 0.7)")
@@ -165,7 +167,7 @@ def benchmark_main(argv=None):
                          ("--benchmark-root", a.benchmark_root), ("--fragments-root", a.fragments_root)):
         if folder is not None and not Path(folder).is_dir():
             p.error(f"argument {flag}: folder not found: {folder}")
-    if a.method == "rgm" and not Path(a.checkpoint).is_file():
+    if split_method(a.method)[0] == "rgm" and not Path(a.checkpoint).is_file():
         p.error(f"argument --checkpoint: file not found: {a.checkpoint}")
     _device(p, a.device)
     cfg = _run(p.prog, load_config, a.config) if a.config else None

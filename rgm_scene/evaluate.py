@@ -7,6 +7,11 @@ top-k, RANSAC, metrics) reads only the cache, so another tau or top-k reruns in 
 is appended to ``pairs.jsonl`` as it is made, so an interrupted run resumes where it stopped. The
 tau and top-k of stage 2 act on the kept pass's matrix (the test-time guard, ``pipeline.infer``,
 chooses which pass is cached); the pre-alignment and the guard always use the config's tau.
+
+A refined method (``rgm+icp``, ``fpfh+icp``: point-to-plane ICP from each RANSAC estimate, beyond
+the paper) shares the out folder's cache and pairs.jsonl (its rows carry its own label) and writes
+its results.*, est_traj/ and correspondences/ under ``<out>/<method>/``, so a refined figure never
+overwrites or mixes with the paper protocol's.
 """
 from __future__ import annotations
 
@@ -28,13 +33,15 @@ from rgm_scene import runtime
 from rgm_scene.config import Config
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_benchmark, load_fragment, voxelize
 from rgm_scene.pipeline import PairOutput, estimate, infer, match
-from rgm_scene.protocol import METHODS, SPLITS
+from rgm_scene.protocol import SPLITS, split_method
+from rgm_scene.refine import refine_transform
 from rgm_scene.report import (PairRow, RowKey, format_table, score_pair, summarise, timing_summary, write_est_logs,
                               write_outputs)
 
 
 CACHE_FORMAT = 3      # PairOutput.to_npz's layout (3: guarded passes, pass_kept); an older cache is stale
 RESULTS_VERSION = 3   # bump with any code change that alters a per-pair number: old rows become stale
+REFINE_KEYS = ("refine", "icp_distances", "icp_max_iteration")   # matching keys only a refined method uses
 
 
 @dataclass
@@ -61,11 +68,26 @@ class BenchmarkRun:
     identity: dict = dataclasses.field(default_factory=dict)   # what every row depends on but its data
     export_corr: bool = False   # write each row's correspondences (export_correspondences)
     benchmark_root: Optional[Path] = None  # where the records' gt.log / gt.info were read
+    method: str = "rgm"         # a protocol.METHODS label: the rows' method, the results' folder
+
+    @property
+    def refine(self) -> str:
+        return split_method(self.method)[1]
+
+    @property
+    def results_dir(self) -> Path:
+        return results_dir(self.out_dir, self.method)
 
     def row_identity(self, rec: PairRecord) -> str:
         """Digest of the run's identity and the pair's data: a row with another digest is stale."""
         text = json.dumps(self.identity, sort_keys=True) + pair_data_identity(self, rec)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def results_dir(out_dir, method: str) -> Path:
+    """Where a method's results.*, est_traj/ and correspondences/ go: the out folder for the paper's
+    methods, ``<out>/<method>`` for a refined one."""
+    return Path(out_dir) if split_method(method)[1] == "none" else Path(out_dir) / method
 
 
 def benchmark_records(split: str, benchmark_root) -> List[PairRecord]:
@@ -174,21 +196,26 @@ def stale_records(run: BenchmarkRun) -> Dict[tuple, str]:
 
 
 def register_from_cache(run: BenchmarkRun, tau: float, num_corr: Sequence[int]) -> Dict[RowKey, PairRow]:
-    """Stage 2: one row per record and top-k setting, from the cache."""
+    """Stage 2: one row per record and top-k setting, from the cache (for a refined method, ICP
+    also reads the fragments, voxelised as stage 1 did)."""
     jsonl = run.out_dir / "pairs.jsonl"
     done = read_rows(jsonl)
+    m = run.cfg.matching
     with open(jsonl, "a") as fh:
-        for rec in _progress(run.records, f"registration tau={tau}", run):
+        for rec in _progress(run.records, f"registration {run.method} tau={tau}", run):
             ident = run.row_identity(rec)
-            keys = [RowKey(rec.scene, rec.i, rec.j, "rgm", tau, str(k)) for k in num_corr]
+            keys = [RowKey(rec.scene, rec.i, rec.j, run.method, tau, str(k)) for k in num_corr]
             fresh = {k for k in keys if k in done and done[k].identity == ident
-                     and (not run.export_corr or export_path(run.out_dir, rec, k.num_corr).is_file())}
+                     and (not run.export_corr or export_path(run.results_dir, rec, k.num_corr).is_file())}
             run.stats.rows_from_jsonl += len(fresh)
             if len(fresh) == len(keys):
                 continue
             pair, meta = PairOutput.from_npz(cache_path(run.out_dir, rec))
+            clouds = None
+            if run.refine != "none":
+                clouds = [voxelize(p, run.cfg.data.voxel_size) for p in _load_pair(run, rec)]
             t0 = time.perf_counter()
-            ranked = match(pair, run.cfg.matching, tau=tau)
+            ranked = match(pair, m, tau=tau)
             t_s2h = time.perf_counter() - t0
             by_count = {}  # a top-k that keeps every match repeats a smaller k's input exactly
             for k, key in zip(num_corr, keys):
@@ -197,15 +224,21 @@ def register_from_cache(run: BenchmarkRun, tau: float, num_corr: Sequence[int]) 
                 corr = ranked.top(k)
                 if len(corr) not in by_count:
                     t1 = time.perf_counter()
-                    by_count[len(corr)] = (estimate(corr, run.cfg.matching, pair_seed(rec)),
-                                           time.perf_counter() - t1)
-                T, t_ransac = by_count[len(corr)]
+                    T = estimate(corr, m, pair_seed(rec))
+                    t2 = time.perf_counter()
+                    if clouds is not None:
+                        T = refine_transform(run.refine, *clouds, T, m, run.cfg.data.voxel_size)
+                    by_count[len(corr)] = (T, t2 - t1, time.perf_counter() - t2)
+                T, t_ransac, t_refine = by_count[len(corr)]
                 seconds = {"data": meta["t_data"], "network": pair.t_network, "prealign": pair.t_prealign,
                            "soft2hard": t_s2h, "ransac": t_ransac}
-                row = score_pair(rec, "rgm", tau, k, T, corr.src, corr.tgt, seconds, pass_kept=pair.pass_kept)
+                if clouds is not None:
+                    seconds[run.refine] = t_refine
+                row = score_pair(rec, run.method, tau, k, T, corr.src, corr.tgt, seconds,
+                                 pass_kept=pair.pass_kept)
                 row.identity = ident
                 if run.export_corr:
-                    export_correspondences(run.out_dir, rec, str(k), corr.src, corr.tgt, corr.scores, T)
+                    export_correspondences(run.results_dir, rec, str(k), corr.src, corr.tgt, corr.scores, T)
                 fh.write(row.to_json() + "\n")
                 fh.flush()
                 done[key] = row
@@ -235,19 +268,28 @@ def cache_identity(checkpoint_sha256: str, cfg: Config) -> dict:
              "checkpoint_sha256": checkpoint_sha256, "test_time_iterations": m.test_time_iterations,
              "voxel_size": cfg.data.voxel_size}
     if m.test_time_iterations > 1:
-        pre = {k: v for k, v in dataclasses.asdict(m).items() if k not in ("num_corr", "test_time_iterations")}
+        # the refinement acts after the cache, so rgm and rgm+icp share one
+        pre = {k: v for k, v in dataclasses.asdict(m).items()
+               if k not in ("num_corr", "test_time_iterations") + REFINE_KEYS}
         ident["pre_alignment"] = pre
     return ident
 
 
 def run_identity(method: str, cfg: Config, checkpoint_sha256: Optional[str]) -> dict:
-    """Everything a row depends on besides its pair's data and its key (tau, top-k)."""
-    if method == "rgm":
-        matching = {k: v for k, v in dataclasses.asdict(cfg.matching).items() if k != "num_corr"}
-        return {"results_version": RESULTS_VERSION, "method": method, "checkpoint_sha256": checkpoint_sha256,
-                "voxel_size": cfg.data.voxel_size, "matching": matching}
-    return {"results_version": RESULTS_VERSION, "method": method, "voxel_size": cfg.data.voxel_size,
-            "ransac_max_iteration": cfg.matching.ransac_max_iteration}
+    """Everything a row depends on besides its pair's data and its key (tau, top-k); the ICP
+    settings only for a refined method, so changing them never redoes the paper's rows."""
+    base, refine = split_method(method)
+    m = dataclasses.asdict(cfg.matching)
+    if base == "rgm":
+        matching = {k: v for k, v in m.items() if k != "num_corr" and k not in REFINE_KEYS}
+        ident = {"results_version": RESULTS_VERSION, "method": method, "checkpoint_sha256": checkpoint_sha256,
+                 "voxel_size": cfg.data.voxel_size, "matching": matching}
+    else:
+        ident = {"results_version": RESULTS_VERSION, "method": method, "voxel_size": cfg.data.voxel_size,
+                 "ransac_max_iteration": cfg.matching.ransac_max_iteration}
+    if refine != "none":
+        ident["refine"] = {k: m[k] for k in REFINE_KEYS}
+    return ident
 
 
 def _write_json_atomic(path: Path, data) -> None:
@@ -299,7 +341,8 @@ def check_cache_identity(out_dir: Path, ident: dict, replace_stale: bool = False
 
 def rgm_rows(run: BenchmarkRun, tau: float, num_corr: Sequence[int], model, device,
              rank: int = 0, world: int = 1) -> Optional[Dict[str, List[PairRow]]]:
-    """RGM rows per top-k; None on ranks other than 0 (they only share the inference)."""
+    """RGM rows (run.method: rgm or rgm+icp) per top-k; None on ranks other than 0 (they only
+    share the inference)."""
     t0 = time.perf_counter()
     stale = stale_records(run)
     if stale:
@@ -312,39 +355,46 @@ def rgm_rows(run: BenchmarkRun, tau: float, num_corr: Sequence[int], model, devi
     run.log(f"inference: {run.stats.pairs_inferred} pairs run, {run.stats.pairs_from_cache} from cache "
             f"({time.perf_counter() - t0:.1f} s)")
     rows = register_from_cache(run, tau, num_corr)
-    return {str(k): [rows[RowKey(r.scene, r.i, r.j, "rgm", tau, str(k))] for r in run.records] for k in num_corr}
+    return {str(k): [rows[RowKey(r.scene, r.i, r.j, run.method, tau, str(k))] for r in run.records]
+            for k in num_corr}
 
 
 def fpfh_rows(run: BenchmarkRun) -> Dict[str, List[PairRow]]:
-    """FPFH + RANSAC rows (one setting, label 'all': every mutual match)."""
+    """FPFH + RANSAC rows (run.method: fpfh or fpfh+icp; one setting, label 'all': every mutual
+    match). ICP refines on the clouds FPFH voxelised."""
     from rgm_scene.fpfh import register_fpfh
 
     jsonl = run.out_dir / "pairs.jsonl"
     done = read_rows(jsonl)
+    voxel = run.cfg.data.voxel_size
     with open(jsonl, "a") as fh:
-        for rec in _progress(run.records, "fpfh", run):
-            key = RowKey(rec.scene, rec.i, rec.j, "fpfh", None, "all")
+        for rec in _progress(run.records, run.method, run):
+            key = RowKey(rec.scene, rec.i, rec.j, run.method, None, "all")
             ident = run.row_identity(rec)
             if key in done and done[key].identity == ident and (
-                    not run.export_corr or export_path(run.out_dir, rec, "all").is_file()):
+                    not run.export_corr or export_path(run.results_dir, rec, "all").is_file()):
                 run.stats.rows_from_jsonl += 1
                 continue
             t0 = time.perf_counter()
             src, tgt = _load_pair(run, rec)
             t_data = time.perf_counter() - t0
-            res = register_fpfh(src, tgt, voxel_size=run.cfg.data.voxel_size, seed=pair_seed(rec),
+            res = register_fpfh(src, tgt, voxel_size=voxel, seed=pair_seed(rec),
                                 max_iteration=run.cfg.matching.ransac_max_iteration)
-            row = score_pair(rec, "fpfh", None, "all", res["transform"], res["src_corr"], res["tgt_corr"],
-                             {"data": t_data, "fpfh_ransac": res["seconds"]})
+            T, seconds = res["transform"], {"data": t_data, "fpfh_ransac": res["seconds"]}
+            if run.refine != "none":
+                t1 = time.perf_counter()
+                T = refine_transform(run.refine, res["src_down"], res["tgt_down"], T, run.cfg.matching, voxel)
+                seconds[run.refine] = time.perf_counter() - t1
+            row = score_pair(rec, run.method, None, "all", T, res["src_corr"], res["tgt_corr"], seconds)
             row.identity = ident
             if run.export_corr:  # mutual feature matches carry no score: all 1
-                export_correspondences(run.out_dir, rec, "all", res["src_corr"], res["tgt_corr"],
-                                       np.ones(len(res["src_corr"])), res["transform"])
+                export_correspondences(run.results_dir, rec, "all", res["src_corr"], res["tgt_corr"],
+                                       np.ones(len(res["src_corr"])), T)
             fh.write(row.to_json() + "\n")
             fh.flush()
             done[key] = row
             run.stats.pairs_registered += 1
-    return {"all": [done[RowKey(r.scene, r.i, r.j, "fpfh", None, "all")] for r in run.records]}
+    return {"all": [done[RowKey(r.scene, r.i, r.j, run.method, None, "all")] for r in run.records]}
 
 
 def with_settings_of(base: Config, override: Optional[Config]) -> Config:
@@ -355,12 +405,19 @@ def with_settings_of(base: Config, override: Optional[Config]) -> Config:
     return dataclasses.replace(base, matching=override.matching, data=override.data)
 
 
+def with_refine(cfg: Config, refine: str) -> Config:
+    """``cfg`` with matching.refine set to ``refine``: in the benchmark the method label decides,
+    so a config's refine value can never put refined numbers under a paper label or the reverse."""
+    return dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, refine=refine))
+
+
 def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoint=None,
                   tau: Optional[float] = None, num_corr: Optional[Sequence[int]] = None,
                   device: str = "auto", cfg: Optional[Config] = None, max_pairs: Optional[int] = None,
                   progress: bool = True, log=print, replace_stale: bool = False, export_corr: bool = False,
                   benchmark_root=None, fragments_root=None) -> Optional[dict]:
-    """Run one split end to end; write results.{json,csv,md} and pairs.jsonl into ``out_dir`` and
+    """Run one split end to end; write results.{json,csv,md} and pairs.jsonl into ``out_dir`` (a
+    refined method, e.g. 'rgm+icp': its results.* into ``out_dir/<method>``, see results_dir) and
     return results.json's content (None on torchrun ranks other than 0, which share the inference).
     ``replace_stale``: a cache from another checkpoint or network setting is removed, not an error.
     ``benchmark_root`` (holding <split>/<scene>/gt.log, gt.info) and ``fragments_root`` (holding
@@ -371,9 +428,9 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
     fragments_root = Path(data_root if fragments_root is None else fragments_root)
     records = benchmark_records(split, benchmark_root)[:max_pairs]
     out_dir = Path(out_dir)
-    if method == "rgm" and checkpoint is None:
-        raise ValueError("method 'rgm' needs --checkpoint")
-    if method == "rgm" and not Path(checkpoint).is_file():
+    if split_method(method)[0] == "rgm" and checkpoint is None:
+        raise ValueError(f"method '{method}' needs --checkpoint")
+    if split_method(method)[0] == "rgm" and not Path(checkpoint).is_file():
         raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
     # torchrun ranks share one run: rank 0 holds the lock for all of them
     lock = output_lock(out_dir) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext()
@@ -384,8 +441,7 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
 
 def check_settings(method: str, tau, num_corr, max_pairs) -> None:
     """Argument checks that must fail before any work starts."""
-    if method not in METHODS:
-        raise ValueError(f"unknown method '{method}' (choose from {', '.join(METHODS)})")
+    split_method(method)  # ValueError naming the choices
     if tau is not None and not (isinstance(tau, (int, float)) and 0.0 <= tau < 1.0):
         raise ValueError(f"tau must be a number in [0, 1), got {tau!r}")
     if num_corr is not None and (len(num_corr) == 0 or any(int(k) != k or k < 1 for k in num_corr)):
@@ -397,7 +453,8 @@ def check_settings(method: str, tau, num_corr, max_pairs) -> None:
 def _run_locked(split, benchmark_root, fragments_root, out_dir, method, checkpoint, tau, num_corr, device, cfg, records,
                 progress, log, replace_stale, export_corr):
     rank, sha = 0, None
-    if method == "rgm":
+    base, refine = split_method(method)
+    if base == "rgm":
         from rgm_scene.checkpoint import load_model
 
         dev = runtime.init_distributed(runtime.resolve_device(device))
@@ -410,10 +467,11 @@ def _run_locked(split, benchmark_root, fragments_root, out_dir, method, checkpoi
     else:
         cfg = cfg or Config()
         tau = None
+    cfg = with_refine(cfg, refine)
     run = BenchmarkRun(records, fragments_root, out_dir, cfg, BenchmarkStats(), progress, log,
                        identity=run_identity(method, cfg, sha), export_corr=export_corr,
-                       benchmark_root=benchmark_root)
-    if method == "rgm":
+                       benchmark_root=benchmark_root, method=method)
+    if base == "rgm":
         check_cache_identity(out_dir, cache_identity(sha, cfg), replace_stale, log)
         per_setting = rgm_rows(run, tau, num_corr, model, dev, rank, world)
     else:
@@ -421,21 +479,25 @@ def _run_locked(split, benchmark_root, fragments_root, out_dir, method, checkpoi
     if rank != 0:
         return None
     results = _results(split, method, tau, checkpoint, run, per_setting)
-    write_outputs(out_dir, results)
-    write_est_logs(out_dir, split, records, per_setting)
+    write_outputs(run.results_dir, results)
+    write_est_logs(run.results_dir, split, records, per_setting)
     log(format_table(results))
+    if refine != "none":
+        log(f"{method} results: {run.results_dir}")
     return results
 
 
 def _results(split, method, tau, checkpoint, run: BenchmarkRun, per_setting) -> dict:
     used = [r for rows in per_setting.values() for r in rows]
     timing = timing_summary(used)
-    if method == "rgm" and used:
-        # A whole pair = data + network (every pass) + the test-time RANSAC + Soft2Hard + RANSAC for
-        # one num-corr setting.
+    if split_method(method)[0] == "rgm" and used:
+        # A whole pair = data + network (every pass) + the test-time RANSAC + Soft2Hard + RANSAC
+        # (+ ICP) for one num-corr setting.
         timing["total_one_num_corr"] = sum(timing.get(k, 0.0) for k in
-                                           ("data", "network", "prealign", "soft2hard", "ransac"))
+                                           ("data", "network", "prealign", "soft2hard", "ransac", run.refine))
     m = run.cfg.matching
+    refine = None if run.refine == "none" else {
+        "method": run.refine, "distances": list(m.icp_distances), "max_iteration": m.icp_max_iteration}
     return {"split": split, "method": method, "tau": tau, "benchmark_root": str(run.benchmark_root),
             "fragments_root": str(run.fragments_root),
             "checkpoint": None if checkpoint is None else str(checkpoint),
@@ -444,5 +506,6 @@ def _results(split, method, tau, checkpoint, run: BenchmarkRun, per_setting) -> 
             "timing_s_per_pair": timing,
             "ransac": {"backend": m.ransac_backend, "distance": m.ransac_distance,
                        "max_iteration": m.ransac_max_iteration},
+            "refine": refine,
             "identity": run.identity,
             "stats": dataclasses.asdict(run.stats)}

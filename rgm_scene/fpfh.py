@@ -55,7 +55,8 @@ def register_fpfh(src, tgt, voxel_size: float = 0.025, seed: int = 0, max_iterat
     through ``o3d.utility.random.seed``.
 
     Returns dict(transform (4, 4) float64 mapping src into tgt, src_corr (K, 3), tgt_corr (K, 3)
-    float32: the mutual FPFH nearest-neighbour matches (for IR / FMR), seconds: wall time).
+    float32: the mutual FPFH nearest-neighbour matches (for IR / FMR), src_down (N', 3), tgt_down
+    (M', 3) float64: the voxelised clouds (what a refinement such as ICP runs on), seconds: wall time).
     """
     src = check_cloud(src, "src")
     tgt = check_cloud(tgt, "tgt")
@@ -88,4 +89,4 @@ def register_fpfh(src, tgt, voxel_size: float = 0.025, seed: int = 0, max_iterat
     sp, tp = np.asarray(src_pcd.points), np.asarray(tgt_pcd.points)
     return dict(transform=np.asarray(result.transformation, dtype=np.float64).copy(),
                 src_corr=sp[corr[:, 0]].astype(np.float32), tgt_corr=tp[corr[:, 1]].astype(np.float32),
-                seconds=seconds)
+                src_down=sp.copy(), tgt_down=tp.copy(), seconds=seconds)

@@ -152,6 +152,7 @@ def timing_summary(rows: Sequence[PairRow]) -> dict:
 def write_outputs(out_dir, results: dict) -> None:
     """results.json (everything), results.csv (overall and per-scene rows), results.md (the table)."""
     out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)  # a refined method's <out>/<method>/ is new
     (out_dir / "results.json").write_text(json.dumps(results, indent=2))
     cols = ["num_corr", "FMR", "IR", "RR", "RR_pair_averaged", "RRE", "RTE", "n_pairs"]
     with open(out_dir / "results.csv", "w", newline="") as fh:
@@ -205,7 +206,10 @@ def _cm(v) -> str:
 def format_table(results: dict, markdown: bool = False) -> str:
     """The benchmark table of results.json: one line per top-k setting."""
     head = ["#corr", "FMR %", "IR %", "RR % (scene-avg)", "RR % (pair-avg)", "RRE deg", "RTE cm", "RR pairs"]
-    title = (f"{results['method'].upper()} on {results['split']} (tau={results['tau']}): official RR "
+    refine = results.get("refine")
+    refined = (f", refined by point-to-plane ICP at {refine['distances']} m (beyond the paper's protocol)"
+               if refine else "")
+    title = (f"{results['method'].upper()} on {results['split']} (tau={results['tau']}{refined}): official RR "
              f"(gt.info RMSE <= 0.2 m, pairs with j-i>1); FMR/IR on all {results['n_pairs_all']} pairs; "
              f"FMR/IR scene-averaged; RRE/RTE over successful pairs")
     rows = [[k, _pct(r["FMR"]), _pct(r["IR"]), _pct(r["RR"]), _pct(r["RR_pair_averaged"]), _deg(r["RRE"]),

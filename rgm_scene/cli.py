@@ -197,14 +197,20 @@ def register_main(argv=None):
     p.add_argument("--device", default="auto")
     p.add_argument("--tau", type=unit_interval, default=None)
     p.add_argument("--num-corr", type=positive_int, default=None)
+    p.add_argument("--no-refine", action="store_true",
+                   help="RANSAC estimate only, without the point-to-plane ICP refinement")
     a = p.parse_args(argv)
     for name in ("src", "tgt", "checkpoint"):
         if not Path(getattr(a, name)).is_file():
             p.error(f"argument {name if name != 'checkpoint' else '--checkpoint'}: file not found: {getattr(a, name)}")
     _device(p, a.device)
     logging.basicConfig(format=f"{p.prog}: warning: %(message)s", level=logging.WARNING)
-    s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr)
-    print(f"{s['n_correspondences']} correspondences; transform (src -> tgt) written to {a.out}/transform.txt")
+    s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr,
+             refine=not a.no_refine)
+    how = ("RANSAC + point-to-plane ICP at " + ", ".join(f"{d:g}" for d in s["icp_distances"]) + " m"
+           if s["refine"] == "icp" else "RANSAC only, not refined (--no-refine)")
+    print(f"{s['n_correspondences']} correspondences; transform (src -> tgt, {how}) written to "
+          f"{a.out}/transform.txt")
 
 
 def synthmatch_main(argv=None):

@@ -4,6 +4,7 @@
     infer (network, test-time iterations) -> PairOutput
     match (Soft2Hard, top-k)              -> Correspondences
     estimate (RANSAC)                     -> (4, 4) transform, or None with fewer than 3 matches
+    refine (none | point-to-plane ICP)    -> the refined transform (register only; beyond the paper)
 
 Test-time iterations: a pass registers with the config's tau and every hard match, moves src by the
 estimate and runs the network again. A later pass is kept only if its estimate has at least as many
@@ -23,11 +24,12 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from rgm_scene.config import Config, MatchingConfig
+from rgm_scene.config import REFINEMENTS, Config, MatchingConfig
 from rgm_scene.data.threedmatch import voxelize
 from rgm_scene.data.transforms import apply_transform, check_cloud
 from rgm_scene.estimators import count_inliers, ransac
 from rgm_scene.matching import soft2hard
+from rgm_scene.refine import refine_transform
 
 CACHE_FLOOR = 1e-5          # soft-matrix entries below this are cached as exactly 0
 
@@ -118,12 +120,15 @@ class Correspondences:
 @dataclass
 class Registration:
     """One registered pair: transform (4, 4) float64 mapping src into tgt (None: too few matches),
-    the correspondences it came from, the network output, and the voxelised clouds (N, 3) / (M, 3)."""
+    the correspondences it came from, the network output, the voxelised clouds (N, 3) / (M, 3),
+    the refinement applied ('none' | 'icp') and the RANSAC estimate before it (None: failed)."""
     transform: Optional[np.ndarray]
     correspondences: Correspondences
     pair: PairOutput
     src: np.ndarray
     tgt: np.ndarray
+    refine: str = "none"
+    ransac_transform: Optional[np.ndarray] = None
 
 
 def match(pair: PairOutput, cfg: MatchingConfig, tau: Optional[float] = None,
@@ -208,25 +213,32 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
 
 
 def register(model, src_full: np.ndarray, tgt_full: np.ndarray, cfg: Config, device, seed: int = 0,
-             tau: Optional[float] = None, num_corr: Optional[int] = None) -> Registration:
+             tau: Optional[float] = None, num_corr: Optional[int] = None,
+             refine: Optional[str] = None) -> Registration:
     """The whole pipeline on one pair of raw clouds (N, 3) / (M, 3) metres, any float dtype.
 
     Each cloud is centred (in float64, so scans far from the origin keep their precision), voxelised
     at cfg.data.voxel_size, then inferred, matched (``num_corr`` defaults to the largest configured
-    top-k) and estimated; the transform and every point returned are in the input frames."""
+    top-k), estimated and refined (``refine``: 'none' | 'icp', default cfg.matching.refine; ICP runs
+    on the voxelised clouds from the RANSAC estimate); the transform and every point returned are
+    in the input frames."""
+    refine = cfg.matching.refine if refine is None else refine
+    if refine not in REFINEMENTS:  # before the network runs, not after
+        raise ValueError(f"unknown refinement {refine!r} (choose from {', '.join(REFINEMENTS)})")
     src_full, tgt_full = check_cloud(src_full, "src"), check_cloud(tgt_full, "tgt")
     c_src, c_tgt = src_full.mean(axis=0), tgt_full.mean(axis=0)
     src, tgt = (_voxelized(x - c, cfg.data.voxel_size, name)
                 for x, c, name in ((src_full, c_src, "src"), (tgt_full, c_tgt, "tgt")))
     pair = infer(model, src, tgt, cfg, device, seed=seed)
     corr = match(pair, cfg.matching, tau=tau, top_k=max(cfg.matching.num_corr) if num_corr is None else num_corr)
-    T = estimate(corr, cfg.matching, seed)
-    if T is not None:  # T maps src - c_src onto tgt - c_tgt
-        T = _translation(c_tgt) @ T @ _translation(-c_src)
+    T_ransac = estimate(corr, cfg.matching, seed)
+    T = refine_transform(refine, src, tgt, T_ransac, cfg.matching, cfg.data.voxel_size)
+    # Both map src - c_src onto tgt - c_tgt: back to the input frames.
+    T_ransac, T = (None if X is None else _translation(c_tgt) @ X @ _translation(-c_src) for X in (T_ransac, T))
     corr.src, corr.tgt = corr.src + c_src, corr.tgt + c_tgt
     pair.src_nodes, pair.tgt_nodes = pair.src_nodes + c_src, pair.tgt_nodes + c_tgt
     pair.T_init = _translation(c_tgt) @ pair.T_init @ _translation(-c_src)
-    return Registration(T, corr, pair, src + c_src, tgt + c_tgt)
+    return Registration(T, corr, pair, src + c_src, tgt + c_tgt, refine=refine, ransac_transform=T_ransac)
 
 
 def scan_warnings(points: np.ndarray, cfg: Config, name: str) -> list:

@@ -16,9 +16,11 @@ log = logging.getLogger("rgm_scene.register")
 
 
 def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=None, num_corr=None,
-                   seed=0) -> dict:
+                   seed=0, refine: bool = True) -> dict:
     """Estimate T mapping SRC into TGT; write transform.txt, aligned_src.ply, correspondences.csv,
-    alignment.png and summary.json into ``out_dir``. Inputs: .ply / .pcd / .npy, metres."""
+    alignment.png and summary.json into ``out_dir``. Inputs: .ply / .pcd / .npy, metres.
+    ``refine``: point-to-plane ICP from the RANSAC estimate (the checkpoint config's icp_distances),
+    on by default here because one pair wants the best transform, not the paper's protocol."""
     model, cfg, dev = load_model(checkpoint, device)
     # float64: the pipeline centres each cloud before the float32 network sees it
     src_full = load_fragment(src_path, dtype=np.float64)
@@ -26,7 +28,8 @@ def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=N
     for cloud, name in ((src_full, "src"), (tgt_full, "tgt")):
         for warning in scan_warnings(cloud, cfg, name):
             log.warning(warning)
-    reg = register(model, src_full, tgt_full, cfg, dev, seed=seed, tau=tau, num_corr=num_corr)
+    reg = register(model, src_full, tgt_full, cfg, dev, seed=seed, tau=tau, num_corr=num_corr,
+                   refine="icp" if refine else "none")
     corr = reg.correspondences
     tau = cfg.matching.tau if tau is None else float(tau)
     if reg.transform is None:
@@ -44,7 +47,10 @@ def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=N
             fh.write(",".join(f"{v:.5f}" for v in (*a, *b)) + f",{s:.6f}\n")
     plot_alignment(out / "alignment.png", reg.src, reg.tgt, apply_transform(reg.src, T))
     summary = {"transform": T.tolist(), "n_correspondences": int(len(corr)), "tau": tau,
-               "n_src_points": int(len(reg.src)), "n_tgt_points": int(len(reg.tgt))}
+               "n_src_points": int(len(reg.src)), "n_tgt_points": int(len(reg.tgt)),
+               "refine": reg.refine, "transform_ransac": reg.ransac_transform.tolist(),
+               "icp_distances": list(cfg.matching.icp_distances) if reg.refine == "icp" else None,
+               "test_time_passes": reg.pair.passes, "test_time_pass_kept": reg.pair.pass_kept}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 

@@ -1,5 +1,5 @@
 """ICP refinement in the harness: rgm+icp / fpfh+icp rows and outputs apart from the paper's,
-pass_kept in every RGM row, one-line config errors."""
+pass_kept in every RGM row, rgm-register with and without --no-refine, one-line config errors."""
 import json
 
 import numpy as np
@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from harness_utils import tiny_config_file
-from rgm_scene.cli import benchmark_main
+from rgm_scene.cli import benchmark_main, register_main
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment, voxelize
 from rgm_scene.evaluate import cache_path, run_benchmark
 from rgm_scene.pipeline import PairOutput
@@ -78,6 +78,26 @@ def test_fpfh_icp_has_its_own_label(setup, tmp_path):
     assert rows[0].pass_kept is None
     assert (tmp_path / "fpfh+icp" / "est_traj" / SPLIT / "all").is_dir()
     assert not (tmp_path / "results.json").exists()
+
+
+def test_register_refines_unless_told_not_to(setup, tmp_path, capsys):
+    root, ckpt, _ = setup
+    src = root / "synth-test-000" / "cloud_bin_1.npy"
+    tgt = root / "synth-test-000" / "cloud_bin_0.npy"
+    args = [str(src), str(tgt), "--checkpoint", str(ckpt), "--tau", "0.0", "--device", "cpu"]
+    register_main(args + ["--out", str(tmp_path / "icp")])
+    said_icp = capsys.readouterr().out
+    register_main(args + ["--out", str(tmp_path / "plain"), "--no-refine"])
+    said_plain = capsys.readouterr().out
+    icp = json.loads((tmp_path / "icp" / "summary.json").read_text())
+    plain = json.loads((tmp_path / "plain" / "summary.json").read_text())
+    assert icp["refine"] == "icp" and plain["refine"] == "none"
+    assert "point-to-plane ICP" in said_icp and "--no-refine" in said_plain
+    # the same RANSAC estimate underneath; without refinement it is the answer
+    np.testing.assert_allclose(icp["transform_ransac"], plain["transform"], atol=1e-9)
+    np.testing.assert_allclose(plain["transform_ransac"], plain["transform"], atol=0)
+    np.testing.assert_allclose(np.loadtxt(tmp_path / "icp" / "transform.txt"), icp["transform"], atol=1e-9)
+    assert icp["test_time_pass_kept"] in (1, 2)
 
 
 @pytest.mark.parametrize("value", [[], [0.2, -0.1]])

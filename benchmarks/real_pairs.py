@@ -7,6 +7,10 @@ matches), seconds. The summary is the benchmark's (rgm_scene.report), one "scene
 
     python benchmarks/real_pairs.py --method fpfh --voxel-size 0.025 --max-iteration 50000 --seeds 0 1 2
     python benchmarks/real_pairs.py --method rgm
+
+``rgm+icp`` / ``fpfh+icp`` refine each RANSAC estimate with point-to-plane ICP (beyond the paper):
+RGM on its voxelised clouds with its checkpoint config's matching.icp_distances, FPFH on the clouds
+it voxelised with --icp-distances (default 6, 3, 1.5 x --voxel-size).
 """
 from __future__ import annotations
 
@@ -21,15 +25,19 @@ from typing import Callable, List, Optional, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from rgm_scene.config import default_icp_distances
 from rgm_scene.data.threedmatch import PairRecord, load_benchmark
 from rgm_scene.fpfh import register_fpfh
 from rgm_scene.metrics import correspondence_rmse, inlier_ratio
 from rgm_scene.paths import default_checkpoint, shared_3dmatch
+from rgm_scene.protocol import METHODS, split_method
+from rgm_scene.refine import refine_icp
 from rgm_scene.report import PairRow, format_scene_table, score_pair, summarise
 
 CORR_RADIUS = 0.0375  # metres: ground-truth correspondence radius of the correspondence RMSE
 
-# register(src (N, 3), tgt (M, 3), seed) -> (T (4, 4) src -> tgt or None, src_corr (K, 3), tgt_corr (K, 3), seconds)
+# register(src (N, 3), tgt (M, 3), seed) -> (T (4, 4) src -> tgt or None, src_corr (K, 3), tgt_corr (K, 3), seconds,
+#                                           the RGM test-time pass kept, or None)
 Register = Callable[[np.ndarray, np.ndarray, int], tuple]
 
 
@@ -69,17 +77,28 @@ def load_real_pairs(root: Path) -> List[RealPair]:
     return pairs
 
 
-def fpfh_registerer(voxel_size: float, max_iteration: int, mutual: bool = True, confidence: float = 0.999) -> Register:
-    """FPFH + RANSAC as a register function (voxel metres)."""
+def fpfh_registerer(voxel_size: float, max_iteration: int, mutual: bool = True, confidence: float = 0.999,
+                    refine: str = "none", icp_distances: Optional[Sequence[float]] = None,
+                    icp_max_iteration: int = 30) -> Register:
+    """FPFH + RANSAC as a register function (voxel metres); ``refine='icp'``: point-to-plane ICP from
+    the estimate on the voxelised clouds (distances in metres, default 6, 3, 1.5 voxels)."""
+    distances = list(icp_distances or default_icp_distances(voxel_size))
+
     def register(src, tgt, seed):
         res = register_fpfh(src, tgt, voxel_size=voxel_size, seed=seed, max_iteration=max_iteration,
                             mutual_filter=mutual, confidence=confidence)
-        return res["transform"], res["src_corr"], res["tgt_corr"], res["seconds"]
+        T, seconds = res["transform"], res["seconds"]
+        if refine == "icp":
+            t0 = time.perf_counter()
+            T = refine_icp(res["src_down"], res["tgt_down"], T, distances, icp_max_iteration, voxel_size)
+            seconds += time.perf_counter() - t0
+        return T, res["src_corr"], res["tgt_corr"], seconds, None
     return register
 
 
-def rgm_registerer(checkpoint, device="auto") -> Register:
-    """RGM (the checkpoint's config: voxel, tau, test-time passes, RANSAC) as a register function."""
+def rgm_registerer(checkpoint, device="auto", refine: str = "none") -> Register:
+    """RGM (the checkpoint's config: voxel, tau, test-time passes, RANSAC; ``refine='icp'``: its
+    icp_distances) as a register function."""
     from rgm_scene.checkpoint import load_model
     from rgm_scene.pipeline import register as rgm_register
 
@@ -87,8 +106,9 @@ def rgm_registerer(checkpoint, device="auto") -> Register:
 
     def register(src, tgt, seed):
         t0 = time.perf_counter()
-        reg = rgm_register(model, src, tgt, cfg, dev, seed=seed)
-        return reg.transform, reg.correspondences.src, reg.correspondences.tgt, time.perf_counter() - t0
+        reg = rgm_register(model, src, tgt, cfg, dev, seed=seed, refine=refine)
+        return (reg.transform, reg.correspondences.src, reg.correspondences.tgt, time.perf_counter() - t0,
+                reg.pair.pass_kept)
     return register
 
 
@@ -100,10 +120,11 @@ def score_real_pairs(pairs: Sequence[RealPair], register: Register, method: str,
     rows = []
     for p in tqdm(pairs, desc="real pairs", disable=None if progress else True, leave=False):
         for seed in seeds:
-            T, src_c, tgt_c, seconds = register(p.src, p.tgt, seed)
+            T, src_c, tgt_c, seconds, pass_kept = register(p.src, p.tgt, seed)
             corr_rmse = correspondence_rmse(p.src, p.tgt, np.eye(4) if T is None else T, p.T_gt, corr_radius)
             T_log = None if T is None else np.linalg.inv(p.D) @ T
-            row = score_pair(p.rec, method, None, "all", T_log, src_c, tgt_c, {"total": seconds}, corr_rmse)
+            row = score_pair(p.rec, method, None, "all", T_log, src_c, tgt_c, {"total": seconds}, corr_rmse,
+                             pass_kept=pass_kept)
             row.IR = inlier_ratio(src_c, tgt_c, p.T_gt)  # the correspondences live in the files' frames
             row.scene = p.name
             rows.append(row)
@@ -120,9 +141,9 @@ def main(argv=None, progress: bool = True) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=shared_3dmatch(),
                     help="shared/data/3dmatch folder (default: $RGM_SHARED_3DMATCH or ../shared beside the checkout)")
-    ap.add_argument("--method", choices=("fpfh", "rgm"), default="fpfh")
-    ap.add_argument("--checkpoint", default=str(default_checkpoint()), help="for --method rgm")
-    ap.add_argument("--device", default="auto", help="for --method rgm")
+    ap.add_argument("--method", choices=METHODS, default="fpfh")
+    ap.add_argument("--checkpoint", default=str(default_checkpoint()), help="for --method rgm / rgm+icp")
+    ap.add_argument("--device", default="auto", help="for --method rgm / rgm+icp")
     ap.add_argument("--voxel-size", type=float, default=0.025, help="FPFH voxel (RGM uses its config's)")
     ap.add_argument("--max-iteration", type=int, default=50000, help="FPFH RANSAC iterations")
     ap.add_argument("--confidence", type=float, default=0.999)
@@ -130,26 +151,38 @@ def main(argv=None, progress: bool = True) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--corr-radius", type=float, default=CORR_RADIUS,
                     help="ground-truth correspondence radius of the correspondence RMSE (metres)")
+    ap.add_argument("--icp-distances", type=float, nargs="+", default=None,
+                    help="fpfh+icp: ICP correspondence distances in metres, coarse to fine "
+                         "(default 6, 3, 1.5 x --voxel-size)")
+    ap.add_argument("--icp-max-iteration", type=int, default=30, help="fpfh+icp: iterations per ICP stage")
     ap.add_argument("--json", type=Path, default=None, help="write per-pair rows here")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     progress = progress and not args.no_progress
+    base, refine = split_method(args.method)
+    if any(not d > 0 for d in args.icp_distances or ()) or args.icp_max_iteration < 1:
+        ap.error("--icp-distances must be positive metres and --icp-max-iteration >= 1")
 
     try:
         pairs = load_real_pairs(args.root)
     except FileNotFoundError as exc:
         print(exc, file=sys.stderr)
         return 2
-    if args.method == "rgm":
-        register = rgm_registerer(args.checkpoint, args.device)
+    if base == "rgm":
+        register = rgm_registerer(args.checkpoint, args.device, refine)
     else:
-        register = fpfh_registerer(args.voxel_size, args.max_iteration, not args.no_mutual, args.confidence)
+        register = fpfh_registerer(args.voxel_size, args.max_iteration, not args.no_mutual, args.confidence,
+                                   refine, args.icp_distances, args.icp_max_iteration)
     rows = score_real_pairs(pairs, register, args.method, args.seeds, args.corr_radius, log=tqdm.write,
                             progress=progress)
     summary = summarise(rows)
-    setting = (f"method {args.method}" + (f" ({args.checkpoint})" if args.method == "rgm" else
+    setting = (f"method {args.method}" + (f" ({args.checkpoint})" if base == "rgm" else
                f", voxel {args.voxel_size} m, max_iteration {args.max_iteration}, confidence "
                f"{args.confidence}, mutual {not args.no_mutual}") + f", seeds {args.seeds}")
+    if refine == "icp":
+        setting += (", point-to-plane ICP at the checkpoint config's matching.icp_distances" if base == "rgm" else
+                    ", point-to-plane ICP at " + ", ".join(
+                        f"{d:g}" for d in args.icp_distances or default_icp_distances(args.voxel_size)) + " m")
     print()
     print(format_scene_table(summary, f"Real 3DMatch sample pairs: {setting} (one row per pair, "
                                       f"averaged over seeds; RR official, j-i>1 only)"))

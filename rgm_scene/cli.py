@@ -14,7 +14,7 @@ from typing import Callable, NoReturn
 
 from rgm_scene.logs import command_logging, level_of
 from rgm_scene.paths import default_checkpoint, default_synth_root
-from rgm_scene.protocol import METHODS, SPLITS
+from rgm_scene.protocol import METHODS, SPLITS, split_method
 
 DEFAULT_CHECKPOINT = str(default_checkpoint())
 DEFAULT_SYNTH_ROOT = str(default_synth_root())
@@ -136,7 +136,9 @@ def benchmark_parser() -> Parser:
                    help=f"folder with <split>/<scene>/gt.log and <scene>/cloud_bin_<k>.*; "
                         f"default {DEFAULT_SYNTH_ROOT} for the Synth splits")
     p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help="model checkpoint (method rgm)")
-    p.add_argument("--method", default="rgm", choices=METHODS)
+    p.add_argument("--method", default="rgm", choices=METHODS,
+                   help="rgm / fpfh: the paper's protocol; rgm+icp / fpfh+icp: the same refined by "
+                        "point-to-plane ICP (matching.icp_distances), results under <out>/<method>/")
     p.add_argument("--config", default=None,
                    help="YAML whose matching/data sections override the checkpoint's (RANSAC settings)")
     p.add_argument("--tau", type=unit_interval, default=None, help="Soft2Hard threshold (default: config, 0.7)")
@@ -180,7 +182,7 @@ def benchmark_main(argv=None):
                          ("--benchmark-root", a.benchmark_root), ("--fragments-root", a.fragments_root)):
         if folder is not None and not Path(folder).is_dir():
             p.error(f"argument {flag}: folder not found: {folder}")
-    if a.method == "rgm" and not Path(a.checkpoint).is_file():
+    if split_method(a.method)[0] == "rgm" and not Path(a.checkpoint).is_file():
         p.error(f"argument --checkpoint: file not found: {a.checkpoint}")
     _device(p, a.device)
     with p.logging_for(a):
@@ -216,6 +218,8 @@ def register_main(argv=None):
     p.add_argument("--show", action="store_true",
                    help="also open an Open3D window with the aligned pair and the correspondences as lines "
                         "(needs a display; the files, alignment.png included, are written either way)")
+    p.add_argument("--no-refine", action="store_true",
+                   help="RANSAC estimate only, without the point-to-plane ICP refinement")
     a = p.parse_args(argv)
     # before anything else: a window that cannot open must not cost a registration first
     problem = display_problem() if a.show else None
@@ -227,8 +231,11 @@ def register_main(argv=None):
     _device(p, a.device)
     with p.logging_for(a):
         s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr,
-                 show=a.show)
-    print(f"{s['n_correspondences']} correspondences; transform (src -> tgt) written to {a.out}/transform.txt")
+                 show=a.show, refine=not a.no_refine)
+    how = ("RANSAC + point-to-plane ICP at " + ", ".join(f"{d:g}" for d in s["icp_distances"]) + " m"
+           if s["refine"] == "icp" else "RANSAC only, not refined (--no-refine)")
+    print(f"{s['n_correspondences']} correspondences; transform (src -> tgt, {how}) written to "
+          f"{a.out}/transform.txt")
 
 
 def synthmatch_main(argv=None):

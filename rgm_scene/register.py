@@ -19,9 +19,11 @@ log = logging.getLogger(__name__)
 
 
 def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=None, num_corr=None,
-                   seed=0, show: bool = False) -> dict:
+                   seed=0, refine: bool = True, show: bool = False) -> dict:
     """Estimate T mapping SRC into TGT; write transform.txt, aligned_src.ply, correspondences.csv,
     alignment.png and summary.json into ``out_dir``. Inputs: .ply / .pcd / .npy, metres.
+    ``refine``: point-to-plane ICP from the RANSAC estimate (the checkpoint config's icp_distances),
+    on by default here because one pair wants the best transform, not the paper's protocol.
     ``show``: then open an Open3D window on the result (:func:`show_alignment`)."""
     model, cfg, dev = load_model(checkpoint, device)
     # float64: the pipeline centres each cloud before the float32 network sees it
@@ -30,7 +32,8 @@ def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=N
     for cloud, name in ((src_full, "src"), (tgt_full, "tgt")):
         for warning in scan_warnings(cloud, cfg, name):
             log.warning(warning)
-    reg = register(model, src_full, tgt_full, cfg, dev, seed=seed, tau=tau, num_corr=num_corr)
+    reg = register(model, src_full, tgt_full, cfg, dev, seed=seed, tau=tau, num_corr=num_corr,
+                   refine="icp" if refine else "none")
     corr = reg.correspondences
     tau = cfg.matching.tau if tau is None else float(tau)
     if reg.transform is None:
@@ -48,7 +51,10 @@ def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=N
             fh.write(",".join(f"{v:.5f}" for v in (*a, *b)) + f",{s:.6f}\n")
     plot_alignment(out / "alignment.png", reg.src, reg.tgt, apply_transform(reg.src, T))
     summary = {"transform": T.tolist(), "n_correspondences": int(len(corr)), "tau": tau,
-               "n_src_points": int(len(reg.src)), "n_tgt_points": int(len(reg.tgt))}
+               "n_src_points": int(len(reg.src)), "n_tgt_points": int(len(reg.tgt)),
+               "refine": reg.refine, "transform_ransac": reg.ransac_transform.tolist(),
+               "icp_distances": list(cfg.matching.icp_distances) if reg.refine == "icp" else None,
+               "test_time_passes": reg.pair.passes, "test_time_pass_kept": reg.pair.pass_kept}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if show:
         log.info(f"results written to {out}; showing the aligned pair (close the window to finish)")

@@ -187,6 +187,8 @@ def fuse_band(depths, poses: np.ndarray, K: np.ndarray, params) -> np.ndarray:
     hi = lo + p.volume_size
     block = vs * res
     for depth, pose in zip(depths, poses):
+        if not np.any((depth > 0) & (depth < p.max_depth)):
+            continue   # every return lost (e.g. a black surface filling the view): Open3D aborts on it
         img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth, np.float32)))
         ext = o3d.core.Tensor(np.linalg.inv(pose))
         bc = vbg.compute_unique_block_coordinates(img, Kt, ext, 1.0, p.max_depth, p.tsdf_trunc_voxels)

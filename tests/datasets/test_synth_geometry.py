@@ -180,6 +180,21 @@ def test_band_fusion_of_a_plane_is_the_tsdf_band():
     assert len(far) == 0
 
 
+def test_a_frame_that_lost_every_return_is_skipped():
+    # Generating the 180-scene train split stopped in scene 87 or 88: one frame with no valid
+    # depth made Open3D abort ("No block is touched in TSDF volume"). It adds nothing to the TSDF.
+    p = SynthParams(**QUIET)
+    K = sensor.intrinsics(64, 48)
+    plane = np.full((48, 64), 2.0, np.float32)
+    lost = np.zeros((48, 64), np.float32)
+    beyond = np.full((48, 64), p.max_depth + 1.0, np.float32)
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    ref = sensor.fuse_band([plane] * 2, poses[:2], K, p)
+    got = sensor.fuse_band([lost, plane, beyond, plane], poses, K, p)
+    assert len(ref) > 0 and np.array_equal(got, ref)
+    assert len(sensor.fuse_band([lost], poses[:1], K, p)) == 0
+
+
 def test_drifted_poses_keep_the_first_frame():
     rng = np.random.default_rng(0)
     poses = np.tile(np.eye(4), (5, 1, 1))

@@ -1,6 +1,7 @@
 """Issue 13's usability items: the commands' logging (progress on stderr, results on stdout,
 --quiet), the progress bars, rgm-register --show, and the speed benchmarks without ../shared."""
 import logging
+import sys
 from pathlib import Path
 
 import pytest
@@ -103,6 +104,7 @@ def test_real_pairs_bar_follows_progress(setup, shared_3dmatch, tmp_path, monkey
     _, ckpt, _ = setup
     spec = importlib.util.spec_from_file_location("real_pairs", REPO / "benchmarks" / "real_pairs.py")
     real_pairs = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "real_pairs", real_pairs)   # its dataclasses look their module up there
     spec.loader.exec_module(real_pairs)
     # one real pair (the tiny checkpoint registers it in about a second)
     (tmp_path / "pairs").mkdir()
@@ -158,7 +160,9 @@ def test_show_draws_the_aligned_pair_and_one_line_per_correspondence(setup, tmp_
     out = tmp_path / "o"
     register_main([str(src_file), str(tgt_file), "--checkpoint", str(ckpt), "--out", str(out), "--tau", "0.0",
                    "--device", "cpu", "--show"])
-    assert "correspondences; transform (src -> tgt) written to" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "correspondences; transform (src -> tgt, RANSAC + point-to-plane ICP at" in printed
+    assert f"written to {out}/transform.txt" in printed
     for name in ("transform.txt", "aligned_src.ply", "correspondences.csv", "alignment.png"):
         assert (out / name).stat().st_size > 0   # the PNG stays: --show adds the window
     (geometries,) = windows

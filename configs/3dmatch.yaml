@@ -15,6 +15,9 @@ backbone:
   share_influence: true    # speed switches (kpconv/config.py): same outputs up to float rounding
   cpu_kernels: true
   two_pass_norm: true
+  # radius neighbours of the pyramid: auto = Numba for a CPU model, pykeops (else torch) beside a
+  # CUDA one (kpconv.neighbors.resolve_backend) | numba | torch | keops; the same tables from each
+  neighbor_backend: auto
   architecture: [simple, resnetb, resnetb_strided, resnetb, resnetb, resnetb_strided, resnetb, resnetb,
                  resnetb_strided, resnetb, resnetb, nearest_upsample, unary]
 head:

@@ -4,6 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import List, Optional
 
+# Radius-neighbour searches of build_pyramid (kpconv.neighbors.resolve_backend says which "auto" takes)
+NEIGHBOR_BACKENDS = ("auto", "numba", "torch", "keops")
+
 
 @dataclass
 class KPFCNConfig:
@@ -25,6 +28,10 @@ class KPFCNConfig:
     share_influence: bool = True      # influence weights computed once per neighbour table per batch
     cpu_kernels: bool = True          # Numba KPConv contraction / influence / max pool for CPU tensors
     two_pass_norm: bool = True        # mean then centred mean square, affine folded in (not var_mean)
+    # Where the pyramid's radius neighbours are searched (NEIGHBOR_BACKENDS): "auto" takes Numba for
+    # a CPU model, pykeops (else torch brute force) beside a CUDA one. Every backend gives the same
+    # tables (see kpconv.neighbors), so this is a speed setting, not part of the architecture.
+    neighbor_backend: str = "auto"
     architecture: List[str] = field(default_factory=lambda: [
         "simple", "resnetb",
         "resnetb_strided", "resnetb", "resnetb",

@@ -40,15 +40,24 @@ _REL_MARGIN = 1e-9
 _FALLBACK_CHUNK = 1 << 22  # elements of a (rows x supports) distance block in the exact fallback
 
 
-def keops_available() -> tuple[bool, str]:
-    """(True, "") when pykeops imports and compiles a tiny reduction here; else (False, reason)."""
-    try:
-        from pykeops.torch import LazyTensor
-        x = torch.zeros((2, 3), dtype=torch.float64)
-        LazyTensor(x[:, None, :]).sqdist(LazyTensor(x[None, :, :])).sum(dim=1)
-        return True, ""
-    except Exception as exc:  # noqa: BLE001 - any failure (import, compiler, loader) means "unusable"
-        return False, f"{type(exc).__name__}: {exc}".strip()[:500]
+_AVAILABLE: dict = {}  # device -> keops_available's answer, one probe per device and process
+
+
+def keops_available(device="cpu") -> tuple[bool, str]:
+    """(True, "") when pykeops imports and compiles a tiny reduction on ``device`` (a torch.device
+    or its name: CPU through g++, CUDA through nvrtc); else (False, reason). Probed once per device
+    in a process: kpconv.neighbors asks before every "auto" search on CUDA."""
+    dev = torch.device(device)
+    key = str(dev)
+    if key not in _AVAILABLE:
+        try:
+            from pykeops.torch import LazyTensor
+            x = torch.zeros((2, 3), dtype=torch.float64, device=dev)
+            LazyTensor(x[:, None, :]).sqdist(LazyTensor(x[None, :, :])).sum(dim=1)
+            _AVAILABLE[key] = (True, "")
+        except Exception as exc:  # noqa: BLE001 - any failure (import, compiler, loader) means "unusable"
+            _AVAILABLE[key] = (False, f"{type(exc).__name__}: {exc}".strip()[:500])
+    return _AVAILABLE[key]
 
 
 def _k_bucket(k: int) -> int:

@@ -7,7 +7,10 @@ first_dl * 2**(l+1)). With dl_l = first_dl * 2**l and r_l = radius_ratio * dl_l:
   upsamples[l]  level l -> level l+1 within max(r_{l+1}, 1.75 dl_{l+1}), capped at neighbor_limits[l+1]. Each level-l
                 point lies in a level-(l+1) voxel whose barycentre is closer than its diagonal
                 sqrt(3) dl_{l+1} < r_{l+1}, so column 0 is always the true nearest coarse point.
-Everything is computed with the Numba kernels on CPU, then moved to `device`.
+Grid subsampling runs with the Numba kernels on CPU. The radius searches run where the neighbour
+backend says (kpconv.neighbors.resolve_backend for `device`): with Numba on CPU, then moved to
+`device`; with pykeops or torch, on `device` itself (the levels are moved there first), so a CUDA
+model gets its tables built beside it. Every backend gives the same tables.
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ import torch
 
 from .checks import check_lengths, check_points, check_positive
 from .grid import grid_subsample
-from .neighbors import count_radius_neighbors, radius_neighbors
+from .neighbors import count_radius_neighbors, radius_neighbors, resolve_backend
 
 # Upsample radius, in coarse voxels: above the voxel diagonal sqrt(3), so no point lacks a neighbour.
 _UP_RATIO_MIN = 1.75
@@ -34,11 +37,12 @@ class Pyramid:
     pools: List[torch.Tensor]       # (L-1) x (N_{l+1}, K) int64 into level l
     upsamples: List[torch.Tensor]   # (L-1) x (N_l, K) int64 into level l+1
     voxel_sizes: List[float]        # L, metres
+    neighbor_backend: str = "numba"  # the radius search that built the tables (resolve_backend's answer)
 
     def to(self, device) -> "Pyramid":
         mv = lambda ts: [t.to(device) for t in ts]  # noqa: E731
         return Pyramid(mv(self.points), mv(self.lengths), mv(self.neighbors), mv(self.pools),
-                       mv(self.upsamples), list(self.voxel_sizes))
+                       mv(self.upsamples), list(self.voxel_sizes), self.neighbor_backend)
 
     @property
     def num_layers(self) -> int:
@@ -70,10 +74,14 @@ def _levels(points, lengths, num_layers, first_dl):
 
 
 def build_pyramid(points, lengths, num_layers: int = 4, first_dl: float = 0.025, radius_ratio: float = 2.5,
-                  neighbor_limits: Optional[Sequence[Optional[int]]] = None, device="cpu") -> Pyramid:
+                  neighbor_limits: Optional[Sequence[Optional[int]]] = None, device="cpu",
+                  neighbor_backend: str = "auto") -> Pyramid:
     """Pyramid of a stacked batch: points (N, 3) float32 metres (voxelised at first_dl), lengths (B,).
 
-    neighbor_limits: None (uncapped) or one cap (int or None) per level.
+    neighbor_limits: None (uncapped) or one cap (int or None) per level. device: where the
+    tensors go. neighbor_backend: "auto" | "numba" | "torch" | "keops", resolved for `device` by
+    kpconv.neighbors.resolve_backend ("auto": Numba for a CPU device, pykeops or else torch for
+    CUDA); the answer is recorded in Pyramid.neighbor_backend.
     """
     points, lengths = _as_numpy_points(points, lengths)
     first_dl, radius_ratio = _check_common(num_layers, first_dl, radius_ratio)
@@ -83,25 +91,33 @@ def build_pyramid(points, lengths, num_layers: int = 4, first_dl: float = 0.025,
         limits = list(neighbor_limits)
         if len(limits) < num_layers:
             raise ValueError(f"neighbor_limits has {len(limits)} entries but num_layers is {num_layers}")
+    device = torch.device(device)
+    backend = resolve_backend(neighbor_backend, device)
     pts, lens = _levels(points, lengths, num_layers, first_dl)
     dls = [first_dl * 2 ** l for l in range(num_layers)]
+    # Numba searches the numpy levels; the other backends search tensors already on `device`
+    where = pts if backend == "numba" else [torch.from_numpy(p).to(device) for p in pts]
+
+    def search(q: int, s: int, r: float, lim):
+        """Level q's points -> level s's within r metres, capped at lim."""
+        return radius_neighbors(where[q], where[s], lens[q], lens[s], r, lim, backend=backend)
+
     neighbors, pools, upsamples = [], [], []
     for l in range(num_layers):
         r = radius_ratio * dls[l]
-        neighbors.append(radius_neighbors(pts[l], pts[l], lens[l], lens[l], r, limits[l]))
+        neighbors.append(search(l, l, r, limits[l]))
         if l + 1 < num_layers:
-            pools.append(radius_neighbors(pts[l + 1], pts[l], lens[l + 1], lens[l], r, limits[l]))
+            pools.append(search(l + 1, l, r, limits[l]))
             r_up = max(radius_ratio, _UP_RATIO_MIN) * dls[l + 1]
-            up = radius_neighbors(pts[l], pts[l + 1], lens[l], lens[l + 1], r_up, limits[l + 1])
-            if up.shape[0] and (up.shape[1] == 0 or (up[:, 0] == pts[l + 1].shape[0]).any()):
+            up = search(l, l + 1, r_up, limits[l + 1])
+            if up.shape[0] and (up.shape[1] == 0 or bool((up[:, 0] == pts[l + 1].shape[0]).any())):
                 # cannot happen for a grid-subsampled level; a violation means a kernel bug
                 raise RuntimeError(f"upsample level {l}: a point has no coarse neighbour within {r_up} m")
             upsamples.append(up)
-    t = torch.from_numpy
-    pyr = Pyramid(points=[t(p) for p in pts], lengths=[t(n.astype(np.int64)) for n in lens],
-                  neighbors=[t(a) for a in neighbors], pools=[t(a) for a in pools],
-                  upsamples=[t(a) for a in upsamples], voxel_sizes=dls)
-    return pyr.to(device) if torch.device(device).type != "cpu" else pyr
+    t = lambda a: (a if torch.is_tensor(a) else torch.from_numpy(a)).to(device)  # noqa: E731
+    return Pyramid(points=[t(p) for p in where], lengths=[t(n.astype(np.int64)) for n in lens],
+                   neighbors=[t(a) for a in neighbors], pools=[t(a) for a in pools],
+                   upsamples=[t(a) for a in upsamples], voxel_sizes=dls, neighbor_backend=backend)
 
 
 def calibrate_neighbor_limits(samples: Iterable, num_layers: int = 4, first_dl: float = 0.025,

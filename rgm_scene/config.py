@@ -14,6 +14,7 @@ from typing import List, Optional
 
 import yaml
 
+from kpconv.config import NEIGHBOR_BACKENDS
 from kpconv.config import KPFCNConfig as BackboneConfig
 
 
@@ -171,6 +172,8 @@ class Config:
         _check(self.backbone.first_subsampling_dl > 0, "backbone.first_subsampling_dl", "must be > 0")
         _check(self.backbone.norm in ("instance", "group", "batch"), "backbone.norm",
                "must be instance, group or batch")
+        _check(self.backbone.neighbor_backend in NEIGHBOR_BACKENDS, "backbone.neighbor_backend",
+               f"must be one of {', '.join(NEIGHBOR_BACKENDS)}, got {self.backbone.neighbor_backend!r}")
         nl = self.backbone.neighbor_limits
         _check(nl is None or len(nl) == self.backbone.num_layers, "backbone.neighbor_limits",
                f"needs one limit per layer ({self.backbone.num_layers})")

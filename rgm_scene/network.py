@@ -45,7 +45,9 @@ def check_cloud(points: np.ndarray, name: str) -> np.ndarray:
 
 
 def collate_pairs(pairs: Sequence[dict], cfg: Config, device="cpu") -> PairBatch:
-    """Stack voxelised pairs (dicts with 'src', 'tgt' (N, 3) float32 metres and optional 'T')."""
+    """Stack voxelised pairs (dicts with 'src', 'tgt' (N, 3) float32 metres and optional 'T') into a
+    batch on ``device``; the pyramid's neighbours are searched with cfg.backbone.neighbor_backend
+    as resolved for that device (on a CUDA device: there, beside the model)."""
     clouds, lengths, transforms = [], [], []
     for k, pair in enumerate(pairs):
         for key in ("src", "tgt"):
@@ -56,8 +58,9 @@ def collate_pairs(pairs: Sequence[dict], cfg: Config, device="cpu") -> PairBatch
     b = cfg.backbone
     pyramid = build_pyramid(np.concatenate(clouds), np.asarray(lengths, dtype=np.int64),
                             num_layers=b.num_layers, first_dl=b.first_subsampling_dl,
-                            radius_ratio=b.conv_radius, neighbor_limits=b.neighbor_limits)
-    return PairBatch(pyramid=pyramid.to(device), n_pairs=len(pairs), transforms=transforms)
+                            radius_ratio=b.conv_radius, neighbor_limits=b.neighbor_limits, device=device,
+                            neighbor_backend=b.neighbor_backend)
+    return PairBatch(pyramid=pyramid, n_pairs=len(pairs), transforms=transforms)
 
 
 class RGMNetwork(nn.Module):

@@ -83,6 +83,20 @@ def test_stored_config_without_new_keys_loads_with_legacy_behaviour():
     assert (cfg.head.sinkhorn_slack, cfg.loss.supervise_slack) == ("rpm", False)
 
 
+def test_stored_config_without_neighbor_backend_loads_as_auto():
+    # Before the key, pyramids were always searched with Numba on CPU; "auto" does exactly that for
+    # a CPU model and gives the same tables elsewhere, so the default needs no LEGACY_DEFAULTS entry.
+    from rgm_scene.checkpoint import config_from_checkpoint
+    from rgm_scene.config import Config, to_dict
+
+    stored = to_dict(Config())
+    del stored["backbone"]["neighbor_backend"]
+    assert config_from_checkpoint({"config": stored}).backbone.neighbor_backend == "auto"
+    from rgm_scene.checkpoint import load_checkpoint
+    from rgm_scene.paths import default_checkpoint
+    assert "neighbor_backend" not in load_checkpoint(default_checkpoint())["config"]["backbone"]
+
+
 def test_shipped_checkpoint_head_output_unchanged():
     # Frozen at commit 08b8a94 (before the rpm slack existed) with this exact input: the shipped
     # checkpoint must still load as the 'ot' head and give the same C~ and Soft2Hard pairs.

@@ -22,6 +22,7 @@ def test_shipped_configs_load(name):
     assert cfg.matching.refine == "none"
     assert cfg.matching.icp_distances == default_icp_distances(cfg.data.voxel_size)
     assert cfg.matching.icp_distances[-1] == pytest.approx(1.5 * cfg.data.voxel_size)
+    assert cfg.backbone.neighbor_backend == "auto"  # Numba for a CPU model, the GPU beside a CUDA one
 
 
 def test_paper_settings():
@@ -80,7 +81,7 @@ def test_wrong_type_and_value(tmp_path):
 @pytest.mark.parametrize("section,key", [("head", "sinkhorn_slack"), ("loss", "supervise_slack"),
                                          ("loss", "ignore_radius"), ("matching", "min_score"),
                                          ("matching", "refine"), ("matching", "icp_distances"),
-                                         ("matching", "icp_max_iteration")])
+                                         ("matching", "icp_max_iteration"), ("backbone", "neighbor_backend")])
 def test_new_keys_are_required_in_yaml(tmp_path, section, key):
     # The legacy values fill in only for stored checkpoint configs, never for a YAML file.
     d = _base()
@@ -100,7 +101,9 @@ def test_new_keys_are_required_in_yaml(tmp_path, section, key):
                                                ("matching", "icp_distances", [0.1, -0.05]),
                                                ("matching", "icp_distances", [0.05, 0.1]),
                                                ("matching", "icp_distances", 0.1),
-                                               ("matching", "icp_max_iteration", 0)])
+                                               ("matching", "icp_max_iteration", 0),
+                                               ("backbone", "neighbor_backend", "cuda"),
+                                               ("backbone", "neighbor_backend", None)])
 def test_new_keys_are_validated(tmp_path, section, key, value):
     d = _base()
     d[section][key] = value

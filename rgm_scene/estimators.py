@@ -132,7 +132,9 @@ def ransac(src_pts, tgt_pts, distance: float = 0.05, max_iteration: int = 50000,
     point-to-point estimation and no checkers, stopped by max_iteration and confidence.
     backend "torch": our batched RANSAC (see _ransac_torch); it always evaluates all max_iteration
     hypotheses (the published protocol's confidence of 1), so `confidence` only applies to open3d.
-    device: torch backend only; defaults to the input tensor's device, else CPU.
+    device: where the torch backend scores the hypotheses (the model's device in the pipeline);
+    defaults to the input tensor's device, else CPU. The result does not depend on it beyond float
+    rounding: the hypotheses are drawn on CPU for every device.
     Returns (4, 4) float64 mapping src into tgt.
     """
     if backend not in _BACKENDS:
@@ -240,15 +242,17 @@ def _ransac_torch(src_pts, tgt_pts, distance, max_iteration, seed, ransac_n, dev
                   chunk: Optional[int] = None, refine_rounds: int = 3) -> np.ndarray:
     """Batched RANSAC: every hypothesis is scored, the best (most inliers, first on ties) refined.
 
-    Minimal samples come from a torch.Generator seeded with `seed` on the working device, in chunks
-    of `chunk` hypotheses. The squared residual ||R x + t - y||^2 is expanded as a dot product of a
+    Minimal samples come from a CPU torch.Generator seeded with `seed`, in chunks of `chunk`
+    hypotheses, and are then moved to the working device: a seed draws the same hypotheses on
+    every device (CUDA's generator would draw others), so a CUDA run scores what a CPU run scores
+    and only float rounding of the scores can tell them apart. The squared residual ||R x + t - y||^2 is expanded as a dot product of a
     16-vector per hypothesis with a 16-vector per correspondence, so scoring a chunk is one matrix
     product (B, 16) @ (16, K) plus a comparison; the clouds are centred first so that float32 is
     accurate for indoor scenes (residual error ~1e-6 m^2 against a 2.5e-3 m^2 threshold; it grows
     with the squared extent, so clouds tens of metres across would need float64). The winner is refitted by
     SVD (float64) on its inliers, up to refine_rounds times while the inlier count grows.
     The same seed, K, chunk and device give the same result; the hypotheses drawn depend on chunk
-    (each chunk draws its indices column by column), and CPU and CUDA generators differ.
+    (each chunk draws its indices column by column).
     """
     if device is None:
         device = src_pts.device if isinstance(src_pts, torch.Tensor) else torch.device("cpu")
@@ -265,14 +269,15 @@ def _ransac_torch(src_pts, tgt_pts, distance, max_iteration, seed, ransac_n, dev
     if chunk is None:
         chunk = int(min(8192, max(256, 2 ** 23 // K)))     # ~32 MB float32 score buffer
     chunk = min(chunk, max_iteration)
-    gen = torch.Generator(device=device)
+    cpu = torch.device("cpu")
+    gen = torch.Generator(device=cpu)
     gen.manual_seed(seed)
     buf = torch.empty(chunk, K, device=device)
     mask = torch.empty(chunk, K, dtype=torch.bool, device=device)
     best_count, best_R, best_t = -1, None, None
     for start in range(0, max_iteration, chunk):
         b = min(chunk, max_iteration - start)
-        idx = _sample_distinct(K, b, ransac_n, gen, device)
+        idx = _sample_distinct(K, b, ransac_n, gen, cpu).to(device)
         R, t, ok = _kabsch_samples(Xc[idx], Yc[idx])
         torch.mm(_hypothesis_coeffs(R, t), phi, out=buf[:b])
         torch.lt(buf[:b], thr, out=mask[:b])

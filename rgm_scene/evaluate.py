@@ -199,9 +199,11 @@ def stale_records(run: BenchmarkRun) -> Dict[tuple, str]:
     return stale
 
 
-def register_from_cache(run: BenchmarkRun, tau: float, num_corr: Sequence[int]) -> Dict[RowKey, PairRow]:
+def register_from_cache(run: BenchmarkRun, tau: float, num_corr: Sequence[int],
+                        device=None) -> Dict[RowKey, PairRow]:
     """Stage 2: one row per record and top-k setting, from the cache (for a refined method, ICP
-    also reads the fragments, voxelised as stage 1 did)."""
+    also reads the fragments, voxelised as stage 1 did); the torch RANSAC scores on ``device``
+    (the model's; None: CPU)."""
     jsonl = run.out_dir / "pairs.jsonl"
     done = read_rows(jsonl)
     m = run.cfg.matching
@@ -228,7 +230,7 @@ def register_from_cache(run: BenchmarkRun, tau: float, num_corr: Sequence[int]) 
                 corr = ranked.top(k)
                 if len(corr) not in by_count:
                     t1 = time.perf_counter()
-                    T = estimate(corr, m, pair_seed(rec))
+                    T = estimate(corr, m, pair_seed(rec), device=device)
                     t2 = time.perf_counter()
                     if clouds is not None:
                         T = refine_transform(run.refine, *clouds, T, m, run.cfg.data.voxel_size)
@@ -358,7 +360,7 @@ def rgm_rows(run: BenchmarkRun, tau: float, num_corr: Sequence[int], model, devi
         return None
     run.log(f"inference: {run.stats.pairs_inferred} pairs run, {run.stats.pairs_from_cache} from cache "
             f"({time.perf_counter() - t0:.1f} s)")
-    rows = register_from_cache(run, tau, num_corr)
+    rows = register_from_cache(run, tau, num_corr, device)
     return {str(k): [rows[RowKey(r.scene, r.i, r.j, run.method, tau, str(k))] for r in run.records]
             for k in num_corr}
 

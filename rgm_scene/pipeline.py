@@ -141,14 +141,16 @@ def match(pair: PairOutput, cfg: MatchingConfig, tau: Optional[float] = None,
 
 
 def estimate(corr: Correspondences, cfg: MatchingConfig, seed: int,
-             max_iteration: Optional[int] = None) -> Optional[np.ndarray]:
+             max_iteration: Optional[int] = None, device=None) -> Optional[np.ndarray]:
     """RANSAC with the config's backend and inlier distance (and iterations unless given):
-    (4, 4) float64 src -> tgt, or None when fewer than 3 correspondences exist."""
+    (4, 4) float64 src -> tgt, or None when fewer than 3 correspondences exist. ``device``: where
+    the torch backend scores its hypotheses, the model's device in the callers (None: CPU); the
+    same seed draws the same hypotheses on any device, so on CPU the result is what it always was."""
     if len(corr) < 3:
         return None
     return ransac(corr.src, corr.tgt, distance=cfg.ransac_distance,
                   max_iteration=cfg.ransac_max_iteration if max_iteration is None else max_iteration,
-                  seed=seed, backend=cfg.ransac_backend)
+                  seed=seed, backend=cfg.ransac_backend, device=device)
 
 
 @torch.no_grad()
@@ -199,7 +201,7 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
             break
         t0 = time.perf_counter()
         corr = match(pair, m)
-        T = estimate(corr, m, seed)
+        T = estimate(corr, m, seed, device=device)
         score = count_inliers(corr.src, corr.tgt, T, m.ransac_distance)
         t_pre += time.perf_counter() - t0
         if kept is not None and score < kept_score:
@@ -231,7 +233,7 @@ def register(model, src_full: np.ndarray, tgt_full: np.ndarray, cfg: Config, dev
                 for x, c, name in ((src_full, c_src, "src"), (tgt_full, c_tgt, "tgt")))
     pair = infer(model, src, tgt, cfg, device, seed=seed)
     corr = match(pair, cfg.matching, tau=tau, top_k=max(cfg.matching.num_corr) if num_corr is None else num_corr)
-    T_ransac = estimate(corr, cfg.matching, seed)
+    T_ransac = estimate(corr, cfg.matching, seed, device=device)
     T = refine_transform(refine, src, tgt, T_ransac, cfg.matching, cfg.data.voxel_size)
     # Both map src - c_src onto tgt - c_tgt: back to the input frames.
     T_ransac, T = (None if X is None else _translation(c_tgt) @ X @ _translation(-c_src) for X in (T_ransac, T))

@@ -133,7 +133,8 @@ def validate(model, dataset, cfg: Config, device, progress: bool = False) -> dic
             top1.append(feature_top1(out["src_feats"][0], out["tgt_feats"][0], corrs[0]))
         corr = match(PairOutput.from_batch(out, 0), cfg.matching)
         irs.append(inlier_ratio(corr.src, corr.tgt, batch.transforms[0]))
-        T = estimate(corr, cfg.matching, seed=idx, max_iteration=min(cfg.matching.ransac_max_iteration, 10000))
+        T = estimate(corr, cfg.matching, seed=idx, max_iteration=min(cfg.matching.ransac_max_iteration, 10000),
+                     device=device)
         successes.append(T is not None and registration_success(item["src"], T, item["T"]))
     model.train()
     return {"val_loss": float(np.mean(losses)) if losses else math.nan,

@@ -221,6 +221,31 @@ def test_ransac_torch_cuda_matches_accuracy():
     assert rre < 1.0 and rte < 0.02
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_ransac_torch_draws_the_same_hypotheses_on_cuda():
+    # the samples come from a CPU generator for every device: same seed, same winner; only the
+    # float rounding of the scores and the refit differ
+    X, Y, _ = make_problem(800, 0.8, 4)
+    on_cpu = ransac(X, Y, max_iteration=5000, seed=3, device="cpu")
+    np.testing.assert_allclose(ransac(X, Y, max_iteration=5000, seed=3, device="cuda"), on_cpu, atol=1e-6)
+
+
+def test_estimate_scores_on_the_given_device(monkeypatch):
+    from rgm_scene import pipeline
+    from rgm_scene.config import MatchingConfig
+
+    X, Y, T = make_problem(100, 0.3, 5)
+    corr = pipeline.Correspondences(X, Y, np.ones(100), np.arange(100), np.arange(100))
+    cfg = MatchingConfig(ransac_max_iteration=500)
+    default = pipeline.estimate(corr, cfg, seed=1)
+    np.testing.assert_array_equal(pipeline.estimate(corr, cfg, seed=1, device="cpu"), default)
+    np.testing.assert_array_equal(pipeline.estimate(corr, cfg, seed=1, device=torch.device("cpu")), default)
+    seen = []
+    monkeypatch.setattr(pipeline, "ransac", lambda *a, **k: seen.append(k["device"]) or np.eye(4))
+    pipeline.estimate(corr, cfg, seed=1, device="cuda:1")
+    assert seen == ["cuda:1"]
+
+
 def test_ransac_collinear_data_raises():
     X = np.zeros((20, 3), np.float32)
     X[:, 0] = np.arange(20)

@@ -62,6 +62,16 @@ def positive_int(text: str) -> int:
     return v
 
 
+def non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {v}")
+    return v
+
+
 def unit_interval(text: str) -> float:
     """tau: a number in [0, 1)."""
     try:
@@ -152,6 +162,9 @@ def benchmark_parser() -> Parser:
     p.add_argument("--fragments-root", default=None,
                    help="folder holding <scene>/cloud_bin_<k>.{npy,ply,pcd,pth} (default: --data-root), "
                         "e.g. GeoTransformer's data/test or Predator's data/indoor/test")
+    p.add_argument("--num-workers", type=non_negative_int, default=None,
+                   help="loader workers that load, voxelise and build the pyramids of the pairs beside the "
+                        "network (default: the config's train.num_workers); results are the same for any count")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--export-corr", action="store_true",
                    help="write <out>/correspondences/<num_corr>/<scene>/<i>_<j>.npz per pair (src, tgt, scores, transform)")
@@ -191,7 +204,7 @@ def benchmark_main(argv=None):
                        tau=a.tau, num_corr=a.num_corr, device=a.device, cfg=cfg, max_pairs=a.max_pairs,
                        progress=not (a.no_progress or a.quiet), replace_stale=a.replace_stale_cache,
                        export_corr=a.export_corr, benchmark_root=a.benchmark_root,
-                       fragments_root=a.fragments_root)
+                       fragments_root=a.fragments_root, num_workers=a.num_workers)
     if results is not None:  # None on torchrun ranks other than 0
         print(format_table(results))
 

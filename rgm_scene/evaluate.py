@@ -158,23 +158,59 @@ def cache_path(out_dir: Path, rec: PairRecord) -> Path:
     return Path(out_dir) / "cache" / rec.scene / f"{rec.i}_{rec.j}.npz"
 
 
+class InferenceItems:
+    """Stage 1's input, one item per record to infer (a map-style dataset for a DataLoader):
+    the pair voxelised and its pass-1 batch, the pyramid built on CPU with the config's neighbour
+    backend, so that an item is the same in whichever process it is built."""
+
+    def __init__(self, records: Sequence[PairRecord], fragments_root: Path, cfg: Config):
+        self.records, self.fragments_root, self.cfg = list(records), Path(fragments_root), cfg
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, k: int) -> dict:
+        """{"index": k, "src", "tgt": (N, 3) float32 metres voxelised (src = fragment j), "batch":
+        their PairBatch on CPU, "t_data": seconds to load, voxelise and collate them}."""
+        from rgm_scene.network import collate_pairs  # the network imports the whole model stack
+
+        rec = self.records[k]
+        t0 = time.perf_counter()
+        src, tgt = (voxelize(load_fragment(fragment_path(self.fragments_root, rec.scene, f)), self.cfg.data.voxel_size)
+                    for f in (rec.j, rec.i))
+        batch = collate_pairs([{"src": src, "tgt": tgt}], self.cfg, "cpu")
+        return {"index": k, "src": src, "tgt": tgt, "batch": batch, "t_data": time.perf_counter() - t0}
+
+
+def _as_is(item):
+    """The loader's collate for InferenceItems (batch_size None): the item unchanged (the default
+    would turn its numpy arrays into tensors)."""
+    return item
+
+
 def run_inference(run: BenchmarkRun, model, device, rank: int = 0, world: int = 1,
                   stale: Optional[Dict[tuple, str]] = None) -> None:
     """Stage 1 for this rank's share of the records (every world-th), skipping cached pairs.
-    ``stale``: :func:`stale_records`' answer if the caller has it (each cache file is read once)."""
+    ``stale``: :func:`stale_records`' answer if the caller has it (each cache file is read once).
+
+    run.cfg.train.num_workers spawned DataLoader workers load, voxelise and collate the pairs
+    (pass 1's pyramid) beside the network, in order; with 0 the same code runs in this process.
+    Either way the batch is built on CPU, so the cache does not depend on the worker count; the
+    later test-time passes build their pyramids on ``device`` (pipeline.infer)."""
+    from torch.utils.data import DataLoader
+
     stale = stale_records(run) if stale is None else stale
-    for rec in _progress(run.records[rank::world], "inference", run):
-        path = cache_path(run.out_dir, rec)
-        data_id = stale.get((rec.scene, rec.i, rec.j))
-        if data_id is None:
-            run.stats.pairs_from_cache += 1
-            continue
-        t0 = time.perf_counter()
-        src, tgt = (voxelize(p, run.cfg.data.voxel_size) for p in _load_pair(run, rec))
-        t_data = time.perf_counter() - t0
-        pair = infer(model, src, tgt, run.cfg, device, seed=pair_seed(rec))
-        pair.to_npz(path, {"t_data": t_data, "n_src_points": int(len(src)), "n_tgt_points": int(len(tgt)),
-                           "data_identity": data_id})
+    mine = run.records[rank::world]
+    todo = [rec for rec in mine if (rec.scene, rec.i, rec.j) in stale]
+    run.stats.pairs_from_cache += len(mine) - len(todo)
+    loader = DataLoader(InferenceItems(todo, run.fragments_root, run.cfg), batch_size=None, collate_fn=_as_is,
+                        **runtime.loader_options(run.cfg.train.num_workers))
+    for item in _progress(loader, "inference", run):
+        rec = todo[item["index"]]
+        pair = infer(model, item["src"], item["tgt"], run.cfg, device, seed=pair_seed(rec), batch=item["batch"])
+        pair.to_npz(cache_path(run.out_dir, rec), {
+            "t_data": item["t_data"], "n_src_points": int(len(item["src"])), "n_tgt_points": int(len(item["tgt"])),
+            "data_identity": stale[(rec.scene, rec.i, rec.j)]})
         run.stats.network_calls += pair.passes
         run.stats.pairs_inferred += 1
 
@@ -405,10 +441,24 @@ def fpfh_rows(run: BenchmarkRun) -> Dict[str, List[PairRow]]:
 
 def with_settings_of(base: Config, override: Optional[Config]) -> Config:
     """``base`` (a checkpoint's config: its architecture) with the matching and data sections of
-    ``override`` (the caller's RANSAC, tau and voxel settings); a new object, neither is changed."""
+    ``override`` (the caller's RANSAC, tau and voxel settings) and its run-time settings that leave
+    the outputs as they are (backbone.neighbor_backend, train.num_workers); a new object, neither
+    is changed."""
     if override is None:
         return base
-    return dataclasses.replace(base, matching=override.matching, data=override.data)
+    return dataclasses.replace(
+        base, matching=override.matching, data=override.data,
+        backbone=dataclasses.replace(base.backbone, neighbor_backend=override.backbone.neighbor_backend),
+        train=dataclasses.replace(base.train, num_workers=override.train.num_workers))
+
+
+def with_num_workers(cfg: Config, num_workers: Optional[int]) -> Config:
+    """``cfg`` with train.num_workers set to ``num_workers`` (None: unchanged)."""
+    if num_workers is None:
+        return cfg
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
+        raise ValueError(f"num_workers must be an integer >= 0, got {num_workers!r}")
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_workers=num_workers))
 
 
 def with_refine(cfg: Config, refine: str) -> Config:
@@ -421,7 +471,7 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
                   tau: Optional[float] = None, num_corr: Optional[Sequence[int]] = None,
                   device: str = "auto", cfg: Optional[Config] = None, max_pairs: Optional[int] = None,
                   progress: bool = True, log=_log.info, replace_stale: bool = False, export_corr: bool = False,
-                  benchmark_root=None, fragments_root=None) -> Optional[dict]:
+                  benchmark_root=None, fragments_root=None, num_workers: Optional[int] = None) -> Optional[dict]:
     """Run one split end to end; write results.{json,csv,md} and pairs.jsonl into ``out_dir`` (a
     refined method, e.g. 'rgm+icp': its results.* into ``out_dir/<method>``, see results_dir) and
     return results.json's content (None on torchrun ranks other than 0, which share the inference).
@@ -429,8 +479,12 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
     ``benchmark_root`` (holding <split>/<scene>/gt.log, gt.info) and ``fragments_root`` (holding
     <scene>/cloud_bin_<k>.*) default to ``data_root``, so Predator's and GeoTransformer's layouts
     work in place. Progress goes to ``log`` (default: this module's logger, INFO); nothing is
-    printed: the caller shows the table (``rgm_scene.report.format_table(results)``)."""
+    printed: the caller shows the table (``rgm_scene.report.format_table(results)``).
+    ``num_workers``: loader workers that prepare the pairs beside the network (None: the config's
+    train.num_workers); the cache is the same for any count. The network, the test-time passes'
+    pyramids and the torch RANSAC run on ``device``."""
     check_settings(method, tau, num_corr, max_pairs)
+    with_num_workers(Config(), num_workers)  # a bad count fails before any work starts
     benchmark_root = Path(data_root if benchmark_root is None else benchmark_root)
     fragments_root = Path(data_root if fragments_root is None else fragments_root)
     records = benchmark_records(split, benchmark_root)[:max_pairs]
@@ -443,7 +497,7 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
     lock = output_lock(out_dir) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext()
     with lock:
         return _run_locked(split, benchmark_root, fragments_root, out_dir, method, checkpoint, tau, num_corr, device, cfg,
-                           records, progress, log, replace_stale, export_corr)
+                           records, progress, log, replace_stale, export_corr, num_workers)
 
 
 def check_settings(method: str, tau, num_corr, max_pairs) -> None:
@@ -458,7 +512,7 @@ def check_settings(method: str, tau, num_corr, max_pairs) -> None:
 
 
 def _run_locked(split, benchmark_root, fragments_root, out_dir, method, checkpoint, tau, num_corr, device, cfg, records,
-                progress, log, replace_stale, export_corr):
+                progress, log, replace_stale, export_corr, num_workers):
     rank, sha = 0, None
     base, refine = split_method(method)
     if base == "rgm":
@@ -468,7 +522,7 @@ def _run_locked(split, benchmark_root, fragments_root, out_dir, method, checkpoi
         rank, world = runtime.dist_info()
         model, cfg_ckpt, dev = load_model(checkpoint, dev)
         sha = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
-        cfg = with_settings_of(cfg_ckpt, cfg)
+        cfg = with_num_workers(with_settings_of(cfg_ckpt, cfg), num_workers)
         tau = cfg.matching.tau if tau is None else float(tau)
         num_corr = list(cfg.matching.num_corr if num_corr is None else num_corr)
     else:

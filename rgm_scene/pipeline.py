@@ -154,19 +154,24 @@ def estimate(corr: Correspondences, cfg: MatchingConfig, seed: int,
 
 
 @torch.no_grad()
-def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device) -> PairOutput:
-    """One forward pass on a voxelised pair, src (N, 3) and tgt (M, 3) float32 metres."""
+def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, batch=None) -> PairOutput:
+    """One forward pass on a voxelised pair, src (N, 3) and tgt (M, 3) float32 metres. ``batch``:
+    their collated PairBatch when already built (by a loader worker); else it is built here, its
+    pyramid on ``device``."""
     from rgm_scene.network import collate_pairs  # the network imports the whole model stack
 
     t0 = time.perf_counter()
-    out = model(collate_pairs([{"src": src, "tgt": tgt}], cfg, device))
+    if batch is None:
+        batch = collate_pairs([{"src": src, "tgt": tgt}], cfg, device)
+    out = model(batch.to(device))
     pair = PairOutput.from_batch(out, 0)
     pair.t_network = time.perf_counter() - t0
     return pair
 
 
 @torch.no_grad()
-def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: int = 0) -> PairOutput:
+def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: int = 0,
+          batch=None) -> PairOutput:
     """The network with up to ``cfg.matching.test_time_iterations`` guarded passes on a voxelised
     pair (src (N, 3), tgt (M, 3) float32 metres).
 
@@ -180,6 +185,10 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     pass would run on the same pre-alignment again), as does a kept pass with fewer than 3 hard
     matches (no estimate to pre-align with). With one iteration no estimate is made.
 
+    ``batch``: pass 1's PairBatch of (src, tgt) if it is already built (the benchmark's loader
+    builds it beside the network); later passes always build theirs here, on ``device``, since
+    they depend on the estimate before them.
+
     Returns the kept pass's PairOutput (its src nodes in the original frame, its T_init, pass_kept
     1-based, passes run). The benchmark caches exactly this and re-runs Soft2Hard / top-k / RANSAC
     at its own tau and num_corr on the kept matrix: the guard chooses which pass's matrix (and
@@ -192,7 +201,7 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     kept, kept_score, pass_kept = None, -1, 1
     t_net = t_pre = 0.0
     for it in range(iters):
-        pair = network_pass(model, apply_transform(src, T_acc), tgt, cfg, device)
+        pair = network_pass(model, apply_transform(src, T_acc), tgt, cfg, device, batch=batch if it == 0 else None)
         t_net += pair.t_network
         pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_acc))
         pair.T_init = T_acc

@@ -1,4 +1,5 @@
-"""Runtime concerns shared by training and the benchmark: device choice and torch.distributed.
+"""Runtime concerns shared by training and the benchmark: device choice, torch.distributed and the
+DataLoader workers that build batches beside the network.
 
 Kept apart so that ``train``, ``checkpoint`` and ``evaluate`` depend on this module, never on each
 other's internals.
@@ -59,3 +60,21 @@ def flush_denormals() -> bool:
     3-4x faster with it, its loss equal to 8 digits. Per thread and inherited by threads started
     later, so the commands call it first thing. Returns whether the CPU supports it."""
     return bool(torch.set_flush_denormal(True))
+
+
+def worker_threads(_worker_id: int = 0) -> None:
+    """A DataLoader worker's init: one torch and one Numba thread, since on a small CPU the
+    network's threads and the workers share the cores."""
+    import numba
+    torch.set_num_threads(1)
+    numba.set_num_threads(1)
+
+
+def loader_options(num_workers: int, persistent: bool = False) -> dict:
+    """DataLoader keyword arguments for ``num_workers`` batch-building workers (none for 0): spawned
+    (a forked child would inherit torch's and Numba's thread pools and a CUDA context), one thread
+    each, two batches ahead. ``persistent``: workers live across iterations (training's epochs)."""
+    if num_workers <= 0:
+        return {}
+    return dict(num_workers=num_workers, multiprocessing_context="spawn", persistent_workers=persistent,
+                prefetch_factor=2, worker_init_fn=worker_threads)

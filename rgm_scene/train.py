@@ -29,7 +29,7 @@ from rgm_scene.loss import (feature_loss, gt_assignment, gt_ignored_pairs, gt_no
 from rgm_scene.metrics import inlier_ratio
 from rgm_scene.network import RGMNetwork, collate_pairs
 from rgm_scene.pipeline import PairOutput, estimate, match
-from rgm_scene.runtime import dist_info, finish_distributed, init_distributed, resolve_device
+from rgm_scene.runtime import dist_info, finish_distributed, init_distributed, loader_options, resolve_device
 
 _log = logging.getLogger(__name__)
 
@@ -186,9 +186,11 @@ class TrainState:
 
 
 # Config keys a resumed run may change, because the steps it replays and the figures it logs stay
-# the same: more epochs extend the schedule, the device and the worker count (tested) only move the
-# same run, and a moved out dir is the same run. Any other change would mix two runs in one folder.
-RESUME_MAY_CHANGE = ("train.epochs", "train.device", "train.num_workers", "train.out_dir")
+# the same: more epochs extend the schedule, the device, the worker count (tested) and the neighbour
+# backend (the same tables from each) only move the same run, and a moved out dir is the same run.
+# Any other change would mix two runs in one folder.
+RESUME_MAY_CHANGE = ("train.epochs", "train.device", "train.num_workers", "train.out_dir",
+                     "backbone.neighbor_backend")
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -281,22 +283,14 @@ def _collate_cpu(items, cfg: Config):
     return collate_pairs(items, cfg, "cpu")
 
 
-def _worker_threads(_):
-    # one thread per worker: on a small CPU the network's threads and the workers share the cores
-    import numba
-    torch.set_num_threads(1)
-    numba.set_num_threads(1)
-
-
 def make_loader(train_set: PairDataset, cfg: Config):
-    """(DataLoader, its EpochBatches): batches (pyramids included) built by cfg.train.num_workers
-    spawned workers, in order, so a run is the same whatever the worker count."""
+    """(DataLoader, its EpochBatches): batches (pyramids included) built on CPU by
+    cfg.train.num_workers spawned workers (in this process for 0), in order, so a run is the same
+    whatever the worker count."""
     sampler = EpochBatches()
-    n = cfg.train.num_workers
-    extra = dict(multiprocessing_context="spawn", persistent_workers=True, prefetch_factor=2,
-                 worker_init_fn=_worker_threads) if n > 0 else {}
-    loader = torch.utils.data.DataLoader(EpochItems(train_set), batch_sampler=sampler, num_workers=n,
-                                         collate_fn=functools.partial(_collate_cpu, cfg=cfg), **extra)
+    loader = torch.utils.data.DataLoader(EpochItems(train_set), batch_sampler=sampler,
+                                         collate_fn=functools.partial(_collate_cpu, cfg=cfg),
+                                         **loader_options(cfg.train.num_workers, persistent=True))
     return loader, sampler
 
 

@@ -98,6 +98,10 @@ def test_bad_inputs(setup, tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         benchmark_main(["--split", "3DMatch", "--out", str(tmp_path / "o4")])
     assert stop.value.code == 2 and "is required for the real split" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        benchmark_main(["--split", SPLIT, "--data-root", str(root), "--out", str(tmp_path / "o5"),
+                        "--num-workers", "-1"])
+    assert stop.value.code == 2 and "--num-workers" in capsys.readouterr().err
 
 
 def test_register_one_pair(setup, tmp_path):
@@ -155,6 +159,25 @@ def test_torchrun_sharded_inference_matches_one_process(setup, tmp_path):
     assert two["stats"]["pairs_inferred"] == (ref["n_pairs_all"] + 1) // 2
     assert len(list((tmp_path / "two" / "cache").rglob("*.npz"))) == ref["n_pairs_all"]
     assert two["per_num_corr"] == json.loads((tmp_path / "one" / "results.json").read_text())["per_num_corr"]
+
+
+def test_worker_count_does_not_change_the_cache(setup, tmp_path):
+    """Pairs loaded, voxelised and collated by a spawned loader worker give the cache of in-process
+    loading, array for array (timings aside), and the same results."""
+    runs = {n: _run(setup, tmp_path / str(n), num_workers=n, max_pairs=3) for n in (0, 1)}
+    assert runs[0]["stats"]["pairs_inferred"] == runs[1]["stats"]["pairs_inferred"] == 3
+    files = sorted(p.relative_to(tmp_path / "0") for p in (tmp_path / "0" / "cache").rglob("*.npz"))
+    assert len(files) == 3
+    for f in files:
+        with np.load(tmp_path / "0" / f) as a, np.load(tmp_path / "1" / f) as b:
+            assert set(a.files) == set(b.files)
+            for key in set(a.files) - {"t_network", "t_prealign", "meta"}:
+                assert a[key].dtype == b[key].dtype and a[key].tobytes() == b[key].tobytes(), (f, key)
+            ma, mb = json.loads(str(a["meta"])), json.loads(str(b["meta"]))
+            assert {k: v for k, v in ma.items() if k != "t_data"} == {k: v for k, v in mb.items() if k != "t_data"}
+    assert runs[0]["per_num_corr"] == runs[1]["per_num_corr"]
+    with pytest.raises(ValueError, match="num_workers"):
+        _run(setup, tmp_path / "bad", num_workers=-1)
 
 
 def test_cache_of_another_checkpoint_is_refused_or_replaced(setup, tmp_path):

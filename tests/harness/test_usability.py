@@ -254,3 +254,31 @@ def test_perf_train_paper_pair_runs_without_the_shared_data(tmp_path, monkeypatc
     res = perf_train.bench_paper_pair(workers=0, samples=16)
     assert res["data"].startswith("generated room-corner pair")
     assert res["kpfcn_forward_s"] > 0 and res["whole_pair_s"] > 0
+
+
+def test_perf_gpu_quick_runs_on_cpu(tmp_path, monkeypatch, capsys):
+    import json
+
+    monkeypatch.setenv("RGM_SHARED_3DMATCH", str(tmp_path / "no_shared"))
+    perf_gpu = _script("perf_gpu")
+    out = tmp_path / "gpu.json"
+    assert perf_gpu.main(["--device", "cpu", "--quick", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "\ndevice cpu: CPU" in "\n" + printed and "every backend's tables equal numba's" in printed
+    res = json.loads(out.read_text())
+    assert res["device"] == "cpu" and res["quick"] and res["data"].startswith("generated room-corner pair")
+    assert [r["config"] for r in res["training"]] == ["synthmatch.yaml", "3dmatch.yaml"]
+    assert all(r["steps_per_s"] > 0 and r["neighbor_backend_on_device"] == "numba" for r in res["training"])
+    assert res["pair"]["whole_pair_s"] > 0 and res["pair"]["passes"] >= 1
+    n = res["neighbors"]
+    assert n["differences"] == [] and len(n["searches"]) == 10
+    assert {"numba", "torch"} <= set(n["pyramid"]) and n["pyramid"]["torch"]["backend_taken"] == "torch"
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="CUDA is present here")
+def test_perf_gpu_refuses_cuda_without_it(capsys):
+    perf_gpu = _script("perf_gpu")
+    assert perf_gpu.main(["--device", "cuda", "--json", "never.json"]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and len(cap.err.strip().splitlines()) == 1
+    assert cap.err.startswith("perf_gpu.py: error: --device cuda:") and "CUDA is not available" in cap.err

@@ -3,7 +3,9 @@ Numba, torch and pykeops backends against each other and scipy cKDTree on a smal
 
 On CPU the three backends give identical arrays (distances in float64 with the same rounding, ties
 by index, the strict radius); the tests compare arrays exactly. pykeops' modules are compiled on
-first use and cached on disk; its tests are skipped where it cannot compile.
+first use and cached on disk: with the cache filled (as by tests/backbone/test_neighbors_keops.py)
+this module takes about 10 s on 2 cores; into an empty cache its K buckets (8, 16, 48, 64) and the
+count reduction add about 15 s each. Its tests are skipped where pykeops cannot compile.
 """
 import numpy as np
 import pytest

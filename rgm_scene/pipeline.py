@@ -141,30 +141,37 @@ def match(pair: PairOutput, cfg: MatchingConfig, tau: Optional[float] = None,
 
 
 def estimate(corr: Correspondences, cfg: MatchingConfig, seed: int,
-             max_iteration: Optional[int] = None) -> Optional[np.ndarray]:
+             max_iteration: Optional[int] = None, device=None) -> Optional[np.ndarray]:
     """RANSAC with the config's backend and inlier distance (and iterations unless given):
-    (4, 4) float64 src -> tgt, or None when fewer than 3 correspondences exist."""
+    (4, 4) float64 src -> tgt, or None when fewer than 3 correspondences exist. ``device``: where
+    the torch backend scores its hypotheses, the model's device in the callers (None: CPU); the
+    same seed draws the same hypotheses on any device, so on CPU the result is what it always was."""
     if len(corr) < 3:
         return None
     return ransac(corr.src, corr.tgt, distance=cfg.ransac_distance,
                   max_iteration=cfg.ransac_max_iteration if max_iteration is None else max_iteration,
-                  seed=seed, backend=cfg.ransac_backend)
+                  seed=seed, backend=cfg.ransac_backend, device=device)
 
 
 @torch.no_grad()
-def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device) -> PairOutput:
-    """One forward pass on a voxelised pair, src (N, 3) and tgt (M, 3) float32 metres."""
+def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, batch=None) -> PairOutput:
+    """One forward pass on a voxelised pair, src (N, 3) and tgt (M, 3) float32 metres. ``batch``:
+    their collated PairBatch when already built (by a loader worker); else it is built here, its
+    pyramid on ``device``."""
     from rgm_scene.network import collate_pairs  # the network imports the whole model stack
 
     t0 = time.perf_counter()
-    out = model(collate_pairs([{"src": src, "tgt": tgt}], cfg, device))
+    if batch is None:
+        batch = collate_pairs([{"src": src, "tgt": tgt}], cfg, device)
+    out = model(batch.to(device))
     pair = PairOutput.from_batch(out, 0)
     pair.t_network = time.perf_counter() - t0
     return pair
 
 
 @torch.no_grad()
-def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: int = 0) -> PairOutput:
+def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: int = 0,
+          batch=None) -> PairOutput:
     """The network with up to ``cfg.matching.test_time_iterations`` guarded passes on a voxelised
     pair (src (N, 3), tgt (M, 3) float32 metres).
 
@@ -178,6 +185,10 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     pass would run on the same pre-alignment again), as does a kept pass with fewer than 3 hard
     matches (no estimate to pre-align with). With one iteration no estimate is made.
 
+    ``batch``: pass 1's PairBatch of (src, tgt) if it is already built (the benchmark's loader
+    builds it beside the network); later passes always build theirs here, on ``device``, since
+    they depend on the estimate before them.
+
     Returns the kept pass's PairOutput (its src nodes in the original frame, its T_init, pass_kept
     1-based, passes run). The benchmark caches exactly this and re-runs Soft2Hard / top-k / RANSAC
     at its own tau and num_corr on the kept matrix: the guard chooses which pass's matrix (and
@@ -190,7 +201,7 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     kept, kept_score, pass_kept = None, -1, 1
     t_net = t_pre = 0.0
     for it in range(iters):
-        pair = network_pass(model, apply_transform(src, T_acc), tgt, cfg, device)
+        pair = network_pass(model, apply_transform(src, T_acc), tgt, cfg, device, batch=batch if it == 0 else None)
         t_net += pair.t_network
         pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_acc))
         pair.T_init = T_acc
@@ -199,7 +210,7 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
             break
         t0 = time.perf_counter()
         corr = match(pair, m)
-        T = estimate(corr, m, seed)
+        T = estimate(corr, m, seed, device=device)
         score = count_inliers(corr.src, corr.tgt, T, m.ransac_distance)
         t_pre += time.perf_counter() - t0
         if kept is not None and score < kept_score:
@@ -231,7 +242,7 @@ def register(model, src_full: np.ndarray, tgt_full: np.ndarray, cfg: Config, dev
                 for x, c, name in ((src_full, c_src, "src"), (tgt_full, c_tgt, "tgt")))
     pair = infer(model, src, tgt, cfg, device, seed=seed)
     corr = match(pair, cfg.matching, tau=tau, top_k=max(cfg.matching.num_corr) if num_corr is None else num_corr)
-    T_ransac = estimate(corr, cfg.matching, seed)
+    T_ransac = estimate(corr, cfg.matching, seed, device=device)
     T = refine_transform(refine, src, tgt, T_ransac, cfg.matching, cfg.data.voxel_size)
     # Both map src - c_src onto tgt - c_tgt: back to the input frames.
     T_ransac, T = (None if X is None else _translation(c_tgt) @ X @ _translation(-c_src) for X in (T_ransac, T))

@@ -1,10 +1,16 @@
 """Checkpoints: atomic writes, weights_only loading, clear errors for corrupt or mismatched files."""
 
+from pathlib import Path
+
 import pytest
 import torch
 
 from rgm_scene.checkpoint import (CheckpointError, load_checkpoint, load_model_weights,
                                   save_checkpoint)
+
+# The checkpoint shipped until SynthMatch 2 (trained before the rpm slack and the newer config keys):
+# what a user's old file looks like, so the legacy loading stays tested after the shipped one changed.
+LEGACY_CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "legacy_synthmatch_v1.pt"
 
 
 def test_round_trip_and_no_temp_left(tmp_path):
@@ -93,18 +99,17 @@ def test_stored_config_without_neighbor_backend_loads_as_auto():
     del stored["backbone"]["neighbor_backend"]
     assert config_from_checkpoint({"config": stored}).backbone.neighbor_backend == "auto"
     from rgm_scene.checkpoint import load_checkpoint
-    from rgm_scene.paths import default_checkpoint
-    assert "neighbor_backend" not in load_checkpoint(default_checkpoint())["config"]["backbone"]
+    assert "neighbor_backend" not in load_checkpoint(LEGACY_CHECKPOINT)["config"]["backbone"]
 
 
-def test_shipped_checkpoint_head_output_unchanged():
-    # Frozen at commit 08b8a94 (before the rpm slack existed) with this exact input: the shipped
-    # checkpoint must still load as the 'ot' head and give the same C~ and Soft2Hard pairs.
+def test_legacy_checkpoint_head_output_unchanged():
+    # Frozen at commit 08b8a94 (before the rpm slack existed) with this exact input: the checkpoint
+    # shipped until SynthMatch 2 (kept as a test fixture) must still load as the 'ot' head and give
+    # the same C~ and Soft2Hard pairs.
     from rgm_scene.checkpoint import load_model
     from rgm_scene.matching import soft2hard
-    from rgm_scene.paths import default_checkpoint
 
-    path = default_checkpoint()
+    path = LEGACY_CHECKPOINT
     model, cfg, _ = load_model(path, "cpu")
     assert cfg.head.sinkhorn_slack == "ot" and cfg.loss.supervise_slack and cfg.matching.min_score == 0.0
     g = torch.Generator().manual_seed(0)

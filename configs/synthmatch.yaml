@@ -38,8 +38,8 @@ loss:
   gamma: 2.0
   gt_match_radius: 0.3
   supervise_slack: false       # the paper's loss covers the real n x m entries only
-  ignore_radius: 0.3           # metres: unmatched pairs closer than this are not negatives; = gt_match_radius
-                               # as DESIGN section 2 states, until a value is chosen on the val split
+  ignore_radius: 0.3           # metres: unmatched pairs closer than this are not negatives; = gt_match_radius;
+                               # chosen on val over 0 (val RR 81 % vs 69 % at 1500 steps, README "Loss ablation")
   feature_weight: 1.0          # InfoNCE on backbone superpoints (rgm_scene.loss.feature_loss): see README
   feature_temperature: 0.1
 matching:

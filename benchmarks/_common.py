@@ -1,5 +1,5 @@
 """What the benchmark scripts share: their input data when the real 3DMatch pairs are absent (a
-clone without ../shared), and writing their results.
+clone without ../shared), timing a call, and writing their results.
 
 The scripts import it as ``benchmarks._common`` after putting the checkout on sys.path, so they
 run as ``python benchmarks/<name>.py`` from a clone without an install.
@@ -7,13 +7,35 @@ run as ``python benchmarks/<name>.py`` from a clone without an install.
 from __future__ import annotations
 
 import json
+import statistics
+import time
 from pathlib import Path
-from typing import Tuple
+from typing import Callable, Optional, Tuple
 
 import numpy as np
 
 PAIR_SAMPLES = 250       # room_corner_pair's default: ~24k + 17k points at 2.5 cm, a voxelised real pair
 FULL_RES_SAMPLES = 350   # ~350k + 250k raw points, the two largest full-resolution real fragments
+
+
+def timed(fn: Callable, repeats: int, sync: Callable[[], None] = lambda: None,
+          slow_s: Optional[float] = None):
+    """(seconds of a first warm-up call, median seconds of ``repeats`` further calls (None for 0),
+    last result). ``sync`` waits for queued device work after each call; a warm-up slower than
+    ``slow_s`` seconds cuts the further calls to one."""
+    t = time.perf_counter()
+    out = fn()
+    sync()
+    first = time.perf_counter() - t
+    if slow_s is not None and first > slow_s:
+        repeats = 1
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        sync()
+        times.append(time.perf_counter() - t)
+    return first, statistics.median(times) if times else None, out
 
 
 def write_json(path, result) -> None:

@@ -40,7 +40,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._common import real_or_generated_pair, room_corner_pair, write_json  # noqa: E402
+from benchmarks._common import real_or_generated_pair, room_corner_pair, timed, write_json  # noqa: E402
 from benchmarks.perf_neighbors_backends import DL0, LIMITS, RADIUS_RATIO, compare, pyramid_searches  # noqa: E402
 from rgm_scene.paths import CHECKOUT_DIR, shared_3dmatch  # noqa: E402
 from rgm_scene.runtime import flush_denormals, resolve_device  # noqa: E402
@@ -48,22 +48,6 @@ from rgm_scene.runtime import flush_denormals, resolve_device  # noqa: E402
 CONFIGS = CHECKOUT_DIR / "configs"
 QUICK_SAMPLES = 8   # room-corner samples per side for --quick: about 170 + 150 points, ~1 s per step
 PROG = "perf_gpu.py"
-
-
-def timed(fn, repeats: int, sync):
-    """(seconds of a first warm-up call, median seconds of `repeats` further calls (None for 0),
-    last result)."""
-    t = time.perf_counter()
-    out = fn()
-    sync()
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        sync()
-        times.append(time.perf_counter() - t)
-    return first, statistics.median(times) if times else None, out
 
 
 def load_pair(args):

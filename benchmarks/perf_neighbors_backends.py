@@ -28,11 +28,9 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +42,7 @@ sys.path.insert(0, str(REPO))
 from kpconv.grid import grid_subsample  # noqa: E402
 from kpconv.neighbors import _radius_neighbors_torch, radius_neighbors  # noqa: E402
 from kpconv.neighbors_keops import keops_available, radius_neighbors_keops  # noqa: E402
+from benchmarks._common import timed  # noqa: E402
 from rgm_scene.paths import shared_3dmatch  # noqa: E402
 
 DL0 = 0.025
@@ -100,23 +99,6 @@ def pyramid_searches(points, lengths):
             out.append((f"upsamples L{l}->{l + 1}", pts[l], pts[l + 1], lens[l], lens[l + 1],
                         RADIUS_RATIO * DL0 * 2 ** (l + 1), LIMITS[l + 1]))
     return out
-
-
-def timed(fn, repeats, sync, slow_s=5.0):
-    """(median seconds over `repeats` runs after one warm-up, result of the last run); a search whose
-    warm-up took more than slow_s seconds is timed once."""
-    t = time.perf_counter()
-    out = fn()
-    sync()
-    if time.perf_counter() - t > slow_s:
-        repeats = 1
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        sync()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), out
 
 
 def compare(out, ref, q, s):
@@ -204,8 +186,9 @@ def main():
         row = {"search": name, "nq": int(q.shape[0]), "ns": int(s.shape[0]), "radius": r, "limit": limit}
         ref = None
         for b in backends:
-            sec, out = timed(runner(b, q, s, ql, sl, r, limit, device), args.repeats,
-                             sync if b != "numba" else (lambda: None))
+            # a search whose warm-up took over 5 s is timed once
+            _, sec, out = timed(runner(b, q, s, ql, sl, r, limit, device), args.repeats,
+                                sync if b != "numba" else (lambda: None), slow_s=5.0)
             out = out.cpu().numpy() if torch.is_tensor(out) else np.asarray(out)
             if ref is None:
                 ref = out

@@ -6,9 +6,11 @@ other's internals.
 """
 from __future__ import annotations
 
+import contextlib
 import os
-from typing import Tuple
+from typing import Iterator, Tuple
 
+import numpy as np
 import torch
 import torch.distributed as dist
 
@@ -60,6 +62,27 @@ def flush_denormals() -> bool:
     3-4x faster with it, its loss equal to 8 digits. Per thread and inherited by threads started
     later, so the commands call it first thing. Returns whether the CPU supports it."""
     return bool(torch.set_flush_denormal(True))
+
+
+def denormals_flushed() -> bool:
+    """Whether this thread's CPU treats denormal floats as zero (FTZ/DAZ) now: a denormal times
+    one comes out 0 only then (torch offers a setter, no getter)."""
+    return bool(np.multiply(np.array([1e-310]), 1.0)[0] == 0.0)
+
+
+@contextlib.contextmanager
+def denormals_kept() -> Iterator[None]:
+    """Run the block with IEEE denormals, then restore FTZ/DAZ if it was on. For code that breaks
+    under it: scipy's cKDTree build segfaults on some FPFH feature sets with DAZ on (scipy 1.17;
+    tests/data/fpfh_features_ftz.npz). Threads started inside inherit the mode."""
+    if not denormals_flushed():
+        yield
+        return
+    torch.set_flush_denormal(False)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(True)
 
 
 def worker_threads(_worker_id: int = 0) -> None:

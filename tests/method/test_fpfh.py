@@ -1,7 +1,12 @@
 """FPFH + RANSAC baseline: known rigid motion of a real cloud, a real pair, matches, bad input."""
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import open3d as o3d
 import pytest
+from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 
 from rgm_scene.data.transforms import apply_transform, rotation_error_deg, translation_error
@@ -67,3 +72,34 @@ def test_bad_input():
         register_fpfh(good, good, voxel_size=0.0)
     with pytest.raises(ValueError, match="max_iteration"):
         register_fpfh(good, good, max_iteration=0)
+
+
+FTZ_FEATURES = Path(__file__).resolve().parents[1] / "data" / "fpfh_features_ftz.npz"
+
+
+def test_feature_matches_survive_flushed_denormals(tmp_path):
+    """1200 FPFH vectors of a SynthMatch 2 fragment (rounded to integers) on which scipy's cKDTree
+    build segfaulted once the commands had flushed denormals (rgm-benchmark --method fpfh died on
+    its third Synth3DLoMatch pair). Run in a child process, as the commands do, so a crash fails this
+    test rather than killing pytest; the answer must equal a brute-force reference."""
+    f = np.load(FTZ_FEATURES)["features"].astype(np.float64)
+    src, tgt = f[:700], f
+    out = tmp_path / "corr.npy"
+    code = ("import sys, numpy as np; from rgm_scene.runtime import flush_denormals, denormals_flushed; "
+            "from rgm_scene.fpfh import feature_matches; assert flush_denormals(); "
+            f"f = np.load({str(FTZ_FEATURES)!r})['features'].astype(np.float64); "
+            "c = feature_matches(f[:700], f); assert denormals_flushed(); "
+            f"np.save({str(out)!r}, c)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"child exited {proc.returncode}: {proc.stderr[-2000:]}"
+    got = np.load(out)
+    d = cdist(src, tgt, "sqeuclidean")
+    s2t, t2s = d.argmin(1), d.argmin(0)
+    # ties (duplicate feature vectors) may pick any of the equal neighbours: compare distances
+    assert len(got) > 0
+    np.testing.assert_array_equal(d[got[:, 0], got[:, 1]], d.min(1)[got[:, 0]])
+    np.testing.assert_array_equal(d[got[:, 0], got[:, 1]], d.min(0)[got[:, 1]])
+    unique = (d == d.min(1, keepdims=True)).sum(1) == 1
+    unique_t = (d == d.min(0, keepdims=True)).sum(0) == 1
+    want = {(i, int(s2t[i])) for i in range(len(src)) if unique[i] and unique_t[s2t[i]] and t2s[s2t[i]] == i}
+    assert want <= {tuple(map(int, r)) for r in got}

@@ -130,3 +130,15 @@ def test_legacy_checkpoint_head_output_unchanged():
     assert src.tolist() == [16, 13, 6, 33, 28, 26, 8, 17, 9]
     assert tgt.tolist() == [11, 8, 1, 28, 23, 21, 3, 12, 4]
     assert abs(scores[0] - 0.8960694074630737) < 1e-5
+
+
+def test_saved_file_has_the_umask_mode_not_mkstemps_0600(tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        save_checkpoint(tmp_path / "a.pt", {"model": {}, "config": {}})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "a.pt").stat().st_mode) == 0o644

@@ -34,8 +34,9 @@ loss:
   gamma: 2.0
   gt_match_radius: 0.15
   supervise_slack: false       # the paper's loss covers the real n x m entries only
-  ignore_radius: 0.15          # metres: unmatched pairs closer than this are not negatives; = gt_match_radius
-                               # as DESIGN section 2 states, until a value is chosen on the val split
+  ignore_radius: 0.15          # metres: unmatched pairs closer than this are not negatives; = gt_match_radius,
+                               # the rule chosen on SynthMatch val (0.3 = its gt_match_radius over 0, README
+                               # "Loss ablation"); not tuned on real 3DMatch val, which we do not have
   feature_weight: 0.0          # the paper supervises only the final C~
   feature_temperature: 0.1
 matching:
@@ -49,9 +50,9 @@ matching:
   # Beyond the paper: point-to-plane ICP after RANSAC. This is pipeline.register's default; the
   # benchmark follows its --method (rgm or rgm+icp), rgm-register refines unless --no-refine.
   refine: none                 # none | icp
-  # 6, 3, 1.5 input voxels (0.025 m): the coarse stage reaches 1.5 superpoint spacings (0.1 m), the
-  # error of a superpoint-based estimate; the fine one is 1.5 voxels, about the cloud's point spacing.
-  icp_distances: [0.15, 0.075, 0.0375]   # metres, coarse to fine, one ICP stage each
+  # 2, 1, 0.5 input voxels (0.025 m), chosen on SynthMatch val (README "ICP refinement"): a coarser
+  # first stage (6 voxels) slid right estimates of low-overlap pairs onto other surfaces.
+  icp_distances: [0.05, 0.025, 0.0125]   # metres, coarse to fine, one ICP stage each
   icp_max_iteration: 30        # per stage
 data:
   root: data/3dmatch    # Predator layout: train.pkl / val.pkl pair lists beside <scene>/cloud_bin_<k>.*

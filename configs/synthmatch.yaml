@@ -53,9 +53,9 @@ matching:
   # Beyond the paper: point-to-plane ICP after RANSAC. This is pipeline.register's default; the
   # benchmark follows its --method (rgm or rgm+icp), rgm-register refines unless --no-refine.
   refine: none                 # none | icp
-  # 6, 3, 1.5 input voxels (0.05 m): the coarse stage reaches 1.5 superpoint spacings (0.2 m), the
-  # error of a superpoint-based estimate; the fine one is 1.5 voxels, about the cloud's point spacing.
-  icp_distances: [0.3, 0.15, 0.075]   # metres, coarse to fine, one ICP stage each
+  # 2, 1, 0.5 input voxels (0.05 m), chosen on SynthMatch val (README "ICP refinement"): a coarser
+  # first stage (6 voxels) slid right estimates of low-overlap pairs onto other surfaces.
+  icp_distances: [0.1, 0.05, 0.025]   # metres, coarse to fine, one ICP stage each
   icp_max_iteration: 30        # per stage
 data:
   root: data/synthmatch

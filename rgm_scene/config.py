@@ -23,11 +23,11 @@ class ConfigError(ValueError):
 
 
 REFINEMENTS = ("none", "icp")
-# ICP's coarse-to-fine correspondence distances in input voxels: 6 voxels is 1.5 superpoint
-# spacings (superpoints sit 4 voxels apart), the order of a superpoint-based RANSAC estimate's
-# error; 1.5 voxels is about a voxelised cloud's point spacing, below which many points of one scan
-# have no partner on the other.
-ICP_DISTANCE_VOXELS = (6.0, 3.0, 1.5)
+# ICP's coarse-to-fine correspondence distances in input voxels, chosen on the SynthMatch val split
+# (README "ICP refinement"): 2, 1, 0.5 voxels keep RANSAC's val RR and make its successes ~10x more
+# precise. A first stage of 6 voxels (1.5 superpoint spacings) lost 8 points of val RR on low
+# overlap: that far out, ICP slides a right estimate onto another surface.
+ICP_DISTANCE_VOXELS = (2.0, 1.0, 0.5)
 
 
 def default_icp_distances(voxel_size: float) -> List[float]:

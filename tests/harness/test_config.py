@@ -21,7 +21,7 @@ def test_shipped_configs_load(name):
     # Refinement is off by default (the paper's protocol); its distances follow the config's voxel.
     assert cfg.matching.refine == "none"
     assert cfg.matching.icp_distances == default_icp_distances(cfg.data.voxel_size)
-    assert cfg.matching.icp_distances[-1] == pytest.approx(1.5 * cfg.data.voxel_size)
+    assert cfg.matching.icp_distances[-1] == pytest.approx(0.5 * cfg.data.voxel_size)
     assert cfg.backbone.neighbor_backend == "auto"  # Numba for a CPU model, the GPU beside a CUDA one
 
 
@@ -122,7 +122,7 @@ def test_stored_config_without_icp_keys_gets_distances_for_its_voxel():
     for key in ("refine", "icp_distances", "icp_max_iteration"):
         del stored["matching"][key]
     cfg = config_from_checkpoint({"config": stored})
-    assert cfg.matching.refine == "none" and cfg.matching.icp_distances == [0.3, 0.15, 0.075]
+    assert cfg.matching.refine == "none" and cfg.matching.icp_distances == [0.1, 0.05, 0.025]
     stored["matching"]["icp_distances"] = [0.2]
     assert config_from_checkpoint({"config": stored}).matching.icp_distances == [0.2]
 

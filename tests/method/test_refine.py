@@ -12,7 +12,7 @@ from rgm_scene.data.transforms import apply_transform, rotation_error_deg, trans
 from rgm_scene.refine import refine_icp, refine_transform
 
 VOXEL = 0.025
-DISTANCES = default_icp_distances(VOXEL)          # [0.15, 0.075, 0.0375], as configs/3dmatch.yaml
+DISTANCES = default_icp_distances(VOXEL)          # [0.05, 0.025, 0.0125], as configs/3dmatch.yaml
 
 
 def _perturbation(deg=2.0, metres=0.05, seed=0) -> np.ndarray:

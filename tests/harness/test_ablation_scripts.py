@@ -136,3 +136,31 @@ def test_ablate_tau_prints_the_intervals(tiny_setup, tmp_path, capsys):
     table = (out / "ablate_tau.md").read_text()
     assert "95 % percentile bootstrap interval over the 1 scenes" in table and "fewer than 2 scenes" in table
     assert table in capsys.readouterr().out and (out / "ablate_tau.png").stat().st_size > 0
+
+
+def test_ablate_icp_refines_one_cache_per_schedule(tiny_setup, tmp_path, capsys):
+    import numpy as np
+
+    root, ckpt, cfg = tiny_setup
+    mod = _load("ablate_icp")
+    out = tmp_path / "icp"
+    assert mod.main(["--split", "Synth3DMatch", "--data-root", str(root), "--checkpoint", str(ckpt), "--out", str(out),
+                     "--schedules", "6,3,1.5", "2,1", "--num-corr", "50", "--max-pairs", "2", "--device", "cpu"]) == 0
+    rows = json.loads((out / "ablate_icp.json").read_text())
+    assert [r["schedule"] for r in rows] == ["RANSAC only (rgm)", "6,3,1.5", "2,1"]
+    v = cfg.data.voxel_size
+    np.testing.assert_allclose(rows[1]["distances_m"], [6 * v, 3 * v, 1.5 * v])
+    np.testing.assert_allclose(rows[2]["distances_m"], [2 * v, v])
+    assert rows[0]["distances_m"] is None and rows[0]["icp_s"] is None and rows[2]["icp_s"] > 0
+    # the last schedule's rows are what <out>/rgm+icp/results.json holds, from the one rgm cache
+    stored = json.loads((out / "rgm+icp" / "results.json").read_text())
+    assert stored["refine"]["distances"] == rows[2]["distances_m"] and stored["stats"]["network_calls"] == 0
+    assert (out / "ablate_icp.md").read_text() in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("bad", ["2,x", "1,2", "0", "-1,0.5"])
+def test_ablate_icp_refuses_a_bad_schedule(bad, capsys):
+    mod = _load("ablate_icp")
+    with pytest.raises(SystemExit):
+        mod.main(["--out", "unused", "--schedules", bad])
+    assert "schedule" in capsys.readouterr().err

@@ -2,7 +2,6 @@
 gt_overlap.log) from val.pkl, checked against the pair list and a hand-worked RMSE."""
 import importlib.util
 import pickle
-import sys
 from pathlib import Path
 
 import numpy as np

@@ -1,5 +1,6 @@
 """configs/3dmatch.yaml, the paper's settings, end to end on a tiny input: one training step at full
 width (528-d superpoints, rpm slack, focal loss over the real entries) and one benchmark pair."""
+import math
 from pathlib import Path
 
 import yaml
@@ -27,7 +28,7 @@ def test_paper_config_trains_a_step_and_benchmarks_a_pair(tiny_setup, tmp_path):
     res = train(cfg, progress=False, log=lambda *_: None)
     assert res["step"] == 1
     loss = res["history"][-1]["loss"]
-    assert loss == loss and loss > 0  # a finite, positive focal loss
+    assert math.isfinite(loss) and loss > 0  # a finite, positive focal loss
     ckpt = tmp_path / "train" / "last.pt"
     stored = load_checkpoint(ckpt)
     assert stored["config"]["head"]["sinkhorn_slack"] == "rpm"

@@ -10,7 +10,7 @@ matches), seconds. The summary is the benchmark's (rgm_scene.report), one "scene
 
 ``rgm+icp`` / ``fpfh+icp`` refine each RANSAC estimate with point-to-plane ICP (beyond the paper):
 RGM on its voxelised clouds with its checkpoint config's matching.icp_distances, FPFH on the clouds
-it voxelised with --icp-distances (default 6, 3, 1.5 x --voxel-size).
+it voxelised with --icp-distances (default 2, 1, 0.5 x --voxel-size).
 """
 from __future__ import annotations
 
@@ -81,7 +81,7 @@ def fpfh_registerer(voxel_size: float, max_iteration: int, mutual: bool = True, 
                     refine: str = "none", icp_distances: Optional[Sequence[float]] = None,
                     icp_max_iteration: int = 30) -> Register:
     """FPFH + RANSAC as a register function (voxel metres); ``refine='icp'``: point-to-plane ICP from
-    the estimate on the voxelised clouds (distances in metres, default 6, 3, 1.5 voxels)."""
+    the estimate on the voxelised clouds (distances in metres, default 2, 1, 0.5 voxels)."""
     distances = list(icp_distances or default_icp_distances(voxel_size))
 
     def register(src, tgt, seed):
@@ -153,7 +153,7 @@ def main(argv=None, progress: bool = True) -> int:
                     help="ground-truth correspondence radius of the correspondence RMSE (metres)")
     ap.add_argument("--icp-distances", type=float, nargs="+", default=None,
                     help="fpfh+icp: ICP correspondence distances in metres, coarse to fine "
-                         "(default 6, 3, 1.5 x --voxel-size)")
+                         "(default 2, 1, 0.5 x --voxel-size)")
     ap.add_argument("--icp-max-iteration", type=int, default=30, help="fpfh+icp: iterations per ICP stage")
     ap.add_argument("--json", type=Path, default=None, help="write per-pair rows here")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")

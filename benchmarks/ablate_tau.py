@@ -4,6 +4,7 @@ FMR, IR and RR (scene-averaged) carry their 95 % bootstrap interval over scenes 
 the same scene resamples at every tau, so the intervals of two taus are comparable.
 
 Example: python benchmarks/ablate_tau.py --split Synth3DLoMatch --out out/ablate_tau
+On val: add --benchmark-root out/val_bench --fragments-root data/synthmatch (benchmarks/val_benchmark.py).
 """
 import argparse
 import json
@@ -20,6 +21,10 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--split", default="Synth3DLoMatch", choices=SPLITS)
     p.add_argument("--data-root", default=str(default_synth_root()))
+    p.add_argument("--benchmark-root", default=None,
+                   help="<split>/<scene>/gt.log, gt.info (default: --data-root), e.g. the val folders of "
+                        "benchmarks/val_benchmark.py")
+    p.add_argument("--fragments-root", default=None, help="<scene>/cloud_bin_<k>.* (default: --data-root)")
     p.add_argument("--checkpoint", default=str(default_checkpoint()))
     p.add_argument("--out", default="out/ablate_tau")
     p.add_argument("--taus", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9])
@@ -32,7 +37,8 @@ def main(argv=None):
     for tau in a.taus:
         res = run_benchmark(a.split, a.data_root, a.out, checkpoint=a.checkpoint, tau=tau,
                             num_corr=[a.num_corr], device=a.device, max_pairs=a.max_pairs,
-                            progress=False, log=lambda *_: None)
+                            progress=False, log=lambda *_: None, benchmark_root=a.benchmark_root,
+                            fragments_root=a.fragments_root)
         r = res["per_num_corr"][str(a.num_corr)]
         rows.append({"tau": tau, "FMR": r["FMR"], "IR": r["IR"], "RR": r["RR"],
                      "FMR_ci": r["FMR_ci"], "IR_ci": r["IR_ci"], "RR_ci": r["RR_ci"], "bootstrap": r["bootstrap"],

@@ -164,3 +164,18 @@ def test_ablate_icp_refuses_a_bad_schedule(bad, capsys):
     with pytest.raises(SystemExit):
         mod.main(["--out", "unused", "--schedules", bad])
     assert "schedule" in capsys.readouterr().err
+
+
+def test_ablate_tau_runs_on_the_val_folders(tiny_setup, tmp_path):
+    root, ckpt, _ = tiny_setup
+    val = tmp_path / "val_bench"
+    assert _load("val_benchmark").main(["--data-root", str(root), "--out", str(val)]) == 0
+    out = tmp_path / "tau"
+    _load("ablate_tau").main(["--split", "Synth3DMatch", "--data-root", str(tmp_path / "unused"),
+                              "--benchmark-root", str(val), "--fragments-root", str(root),
+                              "--checkpoint", str(ckpt), "--out", str(out), "--taus", "0.7",
+                              "--num-corr", "50", "--max-pairs", "1", "--device", "cpu"])
+    stored = json.loads((out / "results.json").read_text())
+    assert stored["benchmark_root"] == str(val) and stored["fragments_root"] == str(root)
+    assert all(r["scene"].startswith("synth-val-") for r in
+               (json.loads(line) for line in (out / "pairs.jsonl").read_text().splitlines()))

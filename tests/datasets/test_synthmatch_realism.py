@@ -1,25 +1,15 @@
 """benchmarks/synthmatch_realism.py: its local-geometry measures by construction, and a run on a
 tiny split without the real data (the real side is skipped with a message)."""
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 
+from benchmark_scripts import load_script
 from rgm_scene.data import synthmatch as sm
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("synthmatch_realism", REPO / "benchmarks" / "synthmatch_realism.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_local_geometry_of_a_plane_and_of_an_edge():
-    real = _load()
+    real = load_script("synthmatch_realism")
     g = np.arange(0, 1.0, 0.025)
     x, y = np.meshgrid(g, g)
     plane = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
@@ -42,7 +32,7 @@ def test_runs_without_the_real_data(tmp_path, capsys):
     root = tmp_path / "synth"
     small = sm.SynthParams(fragments_per_scene=5, frames_per_fragment=6, width=64, height=48, tsdf_voxel=0.012)
     sm.generate_split(root, "test", num_scenes=1, seed=0, params=small)
-    real = _load()
+    real = load_script("synthmatch_realism")
     out = tmp_path / "out"
     code = real.main(["--root", str(root), "--real", str(tmp_path / "no_shared"), "--out", str(out),
                       "--max-pairs", "1", "--max-fragments", "2", "--max-iteration", "200"])

@@ -1,6 +1,5 @@
 """benchmarks/val_benchmark.py: the val split written as benchmark folders (gt.log / gt.info /
 gt_overlap.log) from val.pkl, checked against the pair list and a hand-worked RMSE."""
-import importlib.util
 import pickle
 from pathlib import Path
 
@@ -8,19 +7,11 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
+from benchmark_scripts import load_script
 from rgm_scene.data import synthmatch as sm
 from rgm_scene.data.threedmatch import read_gt_info, read_gt_log, read_gt_overlap
 from rgm_scene.metrics import official_rmse
 from test_synthmatch import TINY
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("val_benchmark", REPO / "benchmarks" / "val_benchmark.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +19,7 @@ def val_bench(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth")
     sm.generate_split(root, "val", num_scenes=1, seed=3, params=TINY)
     out = root / "bench"
-    assert _script().main(["--data-root", str(root), "--out", str(out)]) == 0
+    assert load_script("val_benchmark").main(["--data-root", str(root), "--out", str(out)]) == 0
     return root, out
 
 
@@ -76,7 +67,7 @@ def test_val_information_matches_brute_force_and_a_pure_translation(val_bench):
 
 
 def test_val_benchmark_refuses_a_missing_split_or_a_used_folder(tmp_path, val_bench, capsys):
-    mod = _script()
+    mod = load_script("val_benchmark")
     with pytest.raises(SystemExit):
         mod.main(["--data-root", str(tmp_path), "--out", str(tmp_path / "b")])
     assert "val.pkl" in capsys.readouterr().err

@@ -1,29 +1,17 @@
 """benchmarks/ablate_loss.py and ablate_tau.py on the tiny SynthMatch data: arms, overrides, resume,
 the refusal of another config, the real pairs (skipped with a reason when absent) and the intervals."""
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
+from benchmark_scripts import load_script
 from harness_utils import tiny_config_file
 from rgm_scene.checkpoint import load_checkpoint
 from rgm_scene.config import ConfigError
 
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # its dataclasses look their module up there
-    spec.loader.exec_module(mod)
-    return mod
-
 
 def test_ablate_loss_arms():
-    mod = _load("ablate_loss")
+    mod = load_script("ablate_loss")
     assert mod.arm_overrides("ce") == {"loss": {"type": "ce", "alpha": 0.5, "gamma": 0.0}}
     assert mod.arm_overrides("ot") == {"loss": {"type": "focal", "alpha": 0.25, "gamma": 2.0},
                                        "head": {"sinkhorn_slack": "ot"}}
@@ -38,7 +26,7 @@ def test_ablate_loss_arms():
 def test_ablate_loss_tiny_run(tiny_setup, tmp_path, capsys):
     root, _, _ = tiny_setup
     cfg = tiny_config_file(tmp_path, root, train={"epochs": 1, "max_steps_per_epoch": 1})
-    mod = _load("ablate_loss")
+    mod = load_script("ablate_loss")
     out = tmp_path / "out"
     args = ["--config", str(cfg), "--out", str(out), "--arms", "ot", "focal-ir0", "--max-steps", "1",
             "--max-pairs", "1", "--num-corr", "50", "--real-root", str(tmp_path / "no_shared")]
@@ -81,7 +69,7 @@ def test_ablate_loss_tiny_run(tiny_setup, tmp_path, capsys):
 def test_ablate_loss_real_pairs(tiny_setup, shared_3dmatch, tmp_path, capsys):
     root, _, _ = tiny_setup
     cfg = tiny_config_file(tmp_path, root, train={"epochs": 1, "max_steps_per_epoch": 1})
-    mod = _load("ablate_loss")
+    mod = load_script("ablate_loss")
     out = tmp_path / "out"
     assert mod.main(["--config", str(cfg), "--out", str(out), "--arms", "ce", "--max-steps", "1",
                      "--max-pairs", "1", "--num-corr", "50", "--splits", "Synth3DMatch",
@@ -97,7 +85,7 @@ def test_ablate_loss_real_pairs(tiny_setup, shared_3dmatch, tmp_path, capsys):
 
 
 def test_real_pairs_script_without_the_data(tmp_path, capsys):
-    mod = _load("real_pairs")
+    mod = load_script("real_pairs")
     assert mod.main(["--root", str(tmp_path / "none")]) == 2
     assert "real pairs not found at" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="RGM_SHARED_3DMATCH"):
@@ -107,7 +95,7 @@ def test_real_pairs_script_without_the_data(tmp_path, capsys):
 def test_ablate_loss_val_only(tiny_setup, tmp_path, capsys):
     root, _, _ = tiny_setup
     cfg = tiny_config_file(tmp_path, root, train={"epochs": 1, "max_steps_per_epoch": 1})
-    mod = _load("ablate_loss")
+    mod = load_script("ablate_loss")
     out = tmp_path / "out"
     # no test split is read: a missing bench root is no error with --val-only
     assert mod.main(["--config", str(cfg), "--out", str(out), "--arms", "focal-ir0.2", "--max-steps", "1",
@@ -125,7 +113,7 @@ def test_ablate_loss_val_only(tiny_setup, tmp_path, capsys):
 
 def test_ablate_tau_prints_the_intervals(tiny_setup, tmp_path, capsys):
     root, ckpt, _ = tiny_setup
-    mod = _load("ablate_tau")
+    mod = load_script("ablate_tau")
     out = tmp_path / "tau"
     mod.main(["--split", "Synth3DLoMatch", "--data-root", str(root), "--checkpoint", str(ckpt), "--out", str(out),
               "--taus", "0.3", "0.7", "--num-corr", "50", "--max-pairs", "2", "--device", "cpu"])
@@ -142,7 +130,7 @@ def test_ablate_icp_refines_one_cache_per_schedule(tiny_setup, tmp_path, capsys)
     import numpy as np
 
     root, ckpt, cfg = tiny_setup
-    mod = _load("ablate_icp")
+    mod = load_script("ablate_icp")
     out = tmp_path / "icp"
     assert mod.main(["--split", "Synth3DMatch", "--data-root", str(root), "--checkpoint", str(ckpt), "--out", str(out),
                      "--schedules", "6,3,1.5", "2,1", "--num-corr", "50", "--max-pairs", "2", "--device", "cpu"]) == 0
@@ -160,7 +148,7 @@ def test_ablate_icp_refines_one_cache_per_schedule(tiny_setup, tmp_path, capsys)
 
 @pytest.mark.parametrize("bad", ["2,x", "1,2", "0", "-1,0.5"])
 def test_ablate_icp_refuses_a_bad_schedule(bad, capsys):
-    mod = _load("ablate_icp")
+    mod = load_script("ablate_icp")
     with pytest.raises(SystemExit):
         mod.main(["--out", "unused", "--schedules", bad])
     assert "schedule" in capsys.readouterr().err
@@ -169,9 +157,9 @@ def test_ablate_icp_refuses_a_bad_schedule(bad, capsys):
 def test_ablate_tau_runs_on_the_val_folders(tiny_setup, tmp_path):
     root, ckpt, _ = tiny_setup
     val = tmp_path / "val_bench"
-    assert _load("val_benchmark").main(["--data-root", str(root), "--out", str(val)]) == 0
+    assert load_script("val_benchmark").main(["--data-root", str(root), "--out", str(val)]) == 0
     out = tmp_path / "tau"
-    _load("ablate_tau").main(["--split", "Synth3DMatch", "--data-root", str(tmp_path / "unused"),
+    load_script("ablate_tau").main(["--split", "Synth3DMatch", "--data-root", str(tmp_path / "unused"),
                               "--benchmark-root", str(val), "--fragments-root", str(root),
                               "--checkpoint", str(ckpt), "--out", str(out), "--taus", "0.7",
                               "--num-corr", "50", "--max-pairs", "1", "--device", "cpu"])

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from benchmark_scripts import load_script
 from harness_utils import tiny_config_file
 from rgm_scene.cli import benchmark_main, train_main
 from rgm_scene.logs import PACKAGES, command_logging, level_of
@@ -204,16 +205,6 @@ def test_show_alignment_colours_the_lines_by_their_residual(monkeypatch):
     assert np.allclose(np.asarray(geometries[2].colors), [INLIER_COLOUR, INLIER_COLOUR, OUTLIER_COLOUR])
 
 
-def _script(name: str):
-    """benchmarks/<name>.py loaded as a module (it is a script, not an installed module)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_common_pair_and_json(tmp_path, capsys):
     import json
 
@@ -236,7 +227,7 @@ def test_perf_kpconv_ops_runs_without_the_shared_data(tmp_path, monkeypatch, cap
     import json
 
     monkeypatch.setenv("RGM_SHARED_3DMATCH", str(tmp_path / "no_shared"))
-    ops = _script("perf_kpconv_ops")
+    ops = load_script("perf_kpconv_ops")
     out = tmp_path / "ops.json"
     assert ops.main(["--quick", "--repeats", "1", "--scale", "0.002", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
@@ -250,7 +241,7 @@ def test_perf_kpconv_ops_runs_without_the_shared_data(tmp_path, monkeypatch, cap
 
 def test_perf_train_paper_pair_runs_without_the_shared_data(tmp_path, monkeypatch):
     monkeypatch.setenv("RGM_SHARED_3DMATCH", str(tmp_path / "no_shared"))
-    perf_train = _script("perf_train")
+    perf_train = load_script("perf_train")
     res = perf_train.bench_paper_pair(workers=0, samples=16)
     assert res["data"].startswith("generated room-corner pair")
     assert res["kpfcn_forward_s"] > 0 and res["whole_pair_s"] > 0
@@ -260,7 +251,7 @@ def test_perf_gpu_quick_runs_on_cpu(tmp_path, monkeypatch, capsys):
     import json
 
     monkeypatch.setenv("RGM_SHARED_3DMATCH", str(tmp_path / "no_shared"))
-    perf_gpu = _script("perf_gpu")
+    perf_gpu = load_script("perf_gpu")
     out = tmp_path / "gpu.json"
     assert perf_gpu.main(["--device", "cpu", "--quick", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
@@ -277,7 +268,7 @@ def test_perf_gpu_quick_runs_on_cpu(tmp_path, monkeypatch, capsys):
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="CUDA is present here")
 def test_perf_gpu_refuses_cuda_without_it(capsys):
-    perf_gpu = _script("perf_gpu")
+    perf_gpu = load_script("perf_gpu")
     assert perf_gpu.main(["--device", "cuda", "--json", "never.json"]) == 2
     cap = capsys.readouterr()
     assert cap.out == "" and len(cap.err.strip().splitlines()) == 1

@@ -493,6 +493,12 @@ def _radius_neighbors_torch(queries, supports, q_lengths, s_lengths, radius, lim
     return out
 
 
+def check_backend(backend: str) -> None:
+    """ValueError naming the choices unless ``backend`` is one of NEIGHBOR_BACKENDS."""
+    if backend not in NEIGHBOR_BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(map(repr, NEIGHBOR_BACKENDS))}, got {backend!r}")
+
+
 def resolve_backend(backend: str, device="cpu") -> str:
     """The backend ("numba", "keops" or "torch") that radius_neighbors takes for inputs on
     ``device`` (a torch.device or its name; numpy arrays are "cpu").
@@ -502,8 +508,7 @@ def resolve_backend(backend: str, device="cpu") -> str:
     else the torch brute force; torch on any other device. An explicit backend is returned as is,
     except "keops" where pykeops does not work: a RuntimeError giving the reason.
     """
-    if backend not in NEIGHBOR_BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(map(repr, NEIGHBOR_BACKENDS))}, got {backend!r}")
+    check_backend(backend)
     dev = torch.device(device) if torch is not None else None
     if backend in ("keops", "auto") and dev is not None and (backend == "keops" or dev.type == "cuda"):
         from . import neighbors_keops  # lazy: pykeops is an optional extra
@@ -529,8 +534,7 @@ def radius_neighbors(queries, supports, q_lengths, s_lengths, radius, limit=None
     tensors when it works there, else torch), "numba", "torch" or "keops". All give the same array.
     """
     limit = check_limit(limit)
-    if backend not in NEIGHBOR_BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(map(repr, NEIGHBOR_BACKENDS))}, got {backend!r}")
+    check_backend(backend)
     q_t = torch is not None and torch.is_tensor(queries)
     s_t = torch is not None and torch.is_tensor(supports)
     if q_t != s_t:

@@ -453,11 +453,10 @@ def with_settings_of(base: Config, override: Optional[Config]) -> Config:
 
 
 def with_num_workers(cfg: Config, num_workers: Optional[int]) -> Config:
-    """``cfg`` with train.num_workers set to ``num_workers`` (None: unchanged)."""
+    """``cfg`` with train.num_workers set to ``num_workers`` (None: unchanged; check_settings has
+    checked it)."""
     if num_workers is None:
         return cfg
-    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
-        raise ValueError(f"num_workers must be an integer >= 0, got {num_workers!r}")
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_workers=num_workers))
 
 
@@ -483,8 +482,7 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
     ``num_workers``: loader workers that prepare the pairs beside the network (None: the config's
     train.num_workers); the cache is the same for any count. The network, the test-time passes'
     pyramids and the torch RANSAC run on ``device``."""
-    check_settings(method, tau, num_corr, max_pairs)
-    with_num_workers(Config(), num_workers)  # a bad count fails before any work starts
+    check_settings(method, tau, num_corr, max_pairs, num_workers)
     benchmark_root = Path(data_root if benchmark_root is None else benchmark_root)
     fragments_root = Path(data_root if fragments_root is None else fragments_root)
     records = benchmark_records(split, benchmark_root)[:max_pairs]
@@ -500,7 +498,7 @@ def run_benchmark(split: str, data_root, out_dir, method: str = "rgm", checkpoin
                            records, progress, log, replace_stale, export_corr, num_workers)
 
 
-def check_settings(method: str, tau, num_corr, max_pairs) -> None:
+def check_settings(method: str, tau, num_corr, max_pairs, num_workers=None) -> None:
     """Argument checks that must fail before any work starts."""
     split_method(method)  # ValueError naming the choices
     if tau is not None and not (isinstance(tau, (int, float)) and 0.0 <= tau < 1.0):
@@ -509,6 +507,9 @@ def check_settings(method: str, tau, num_corr, max_pairs) -> None:
         raise ValueError(f"num_corr must be positive integers, got {list(num_corr)!r}")
     if max_pairs is not None and (int(max_pairs) != max_pairs or max_pairs < 1):
         raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
+    if num_workers is not None and (isinstance(num_workers, bool) or not isinstance(num_workers, int)
+                                    or num_workers < 0):
+        raise ValueError(f"num_workers must be an integer >= 0, got {num_workers!r}")
 
 
 def _run_locked(split, benchmark_root, fragments_root, out_dir, method, checkpoint, tau, num_corr, device, cfg, records,

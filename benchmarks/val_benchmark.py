@@ -24,8 +24,7 @@ import numpy as np
 
 from rgm_scene import paths
 from rgm_scene.data.synth_pairs import pair_information
-from rgm_scene.data.synth_split import BENCHMARKS, benchmark_of
-from rgm_scene.data.threedmatch import write_gt_info, write_gt_log, write_gt_overlap
+from rgm_scene.data.synth_split import BENCHMARKS, write_benchmark_files
 
 FRAGMENT = re.compile(r"(synth-val-\d{3})/cloud_bin_(\d+)\.npy")
 
@@ -61,18 +60,11 @@ def write_val_benchmark(root: Path, out: Path) -> dict:
         frags = {k: np.load(root / scene / f"cloud_bin_{k}.npy") for k in
                  sorted({e[1] for e in entries} | {e[2] for e in entries})}
         n = len(list((root / scene).glob("cloud_bin_*.npy")))
-        overlaps = [(i, j, ov) for _, i, j, _, ov in entries]
-        for b in BENCHMARKS:
-            sel = [(i, j, T) for _, i, j, T, ov in entries if benchmark_of(ov) == b]
-            if not sel:
-                continue
-            d = out / b / scene
-            write_gt_log(d / "gt.log", [(i, j, n, T) for i, j, T in sel])
-            write_gt_info(d / "gt.info", [(i, j, n, pair_information(frags[j], frags[i], T, params["overlap_radius"],
-                                                                     params["max_info_correspondences"]))
-                                          for i, j, T in sel])
-            write_gt_overlap(d / "gt_overlap.log", overlaps)
-            counts[b] += len(sel)
+        pairs = [(i, j, ov, T, pair_information(frags[j], frags[i], T, params["overlap_radius"],
+                                                params["max_info_correspondences"]))
+                 for _, i, j, T, ov in entries]
+        for b, c in write_benchmark_files(out, scene, n, pairs).items():
+            counts[b] += c
     return counts
 
 

@@ -47,24 +47,31 @@ def write_scene(root: Path, sp: ScenePairs, split: str) -> Dict[str, int]:
     folder.mkdir(parents=True, exist_ok=True)
     for k, f in enumerate(sp.fragments):
         np.save(folder / f"cloud_bin_{k}.npy", np.ascontiguousarray(f, dtype=np.float32))
-    n = len(sp.fragments)
-    counts = {b: 0 for b in BENCHMARKS}
     if split == "test":
-        overlaps = [(i, j, ov) for i, j, ov, _, _ in sp.pairs]
-        for b in BENCHMARKS:
-            sel = [p for p in sp.pairs if benchmark_of(p[2]) == b]
-            if not sel:   # a gt.log must not be empty: the scene is left out of this benchmark
-                continue
-            d = root / b / sp.name
-            write_gt_log(d / "gt.log", [(i, j, n, T) for i, j, _, T, _ in sel])
-            write_gt_info(d / "gt.info", [(i, j, n, info) for i, j, _, _, info in sel])
-            write_gt_overlap(d / "gt_overlap.log", overlaps)
-            counts[b] = len(sel)
-    else:
-        for _, _, ov, _, _ in sp.pairs:
-            b = benchmark_of(ov)
-            if b is not None:
-                counts[b] += 1
+        return write_benchmark_files(root, sp.name, len(sp.fragments), sp.pairs)
+    counts = {b: 0 for b in BENCHMARKS}
+    for _, _, ov, _, _ in sp.pairs:
+        b = benchmark_of(ov)
+        if b is not None:
+            counts[b] += 1
+    return counts
+
+
+def write_benchmark_files(root: Path, scene: str, n_fragments: int, pairs) -> Dict[str, int]:
+    """<root>/<benchmark>/<scene>/gt.log, gt.info and gt_overlap.log (every pair's overlap) for
+    ``pairs`` (i, j, overlap, T (4, 4) mapping fragment j into i, gt.info (6, 6) or None outside
+    the bands), each pair in the benchmark of its overlap; returns pairs per benchmark."""
+    counts = {b: 0 for b in BENCHMARKS}
+    overlaps = [(i, j, ov) for i, j, ov, _, _ in pairs]
+    for b in BENCHMARKS:
+        sel = [p for p in pairs if benchmark_of(p[2]) == b]
+        if not sel:   # a gt.log must not be empty: the scene is left out of this benchmark
+            continue
+        d = root / b / scene
+        write_gt_log(d / "gt.log", [(i, j, n_fragments, T) for i, j, _, T, _ in sel])
+        write_gt_info(d / "gt.info", [(i, j, n_fragments, info) for i, j, _, _, info in sel])
+        write_gt_overlap(d / "gt_overlap.log", overlaps)
+        counts[b] = len(sel)
     return counts
 
 

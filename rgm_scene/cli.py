@@ -90,14 +90,17 @@ def non_negative_float(text: str) -> float:
 
 
 def unit_interval(text: str) -> float:
-    """tau: a number in [0, 1)."""
+    """tau: a number in [0, 1) (config.check_tau's rule)."""
+    from rgm_scene.config import check_tau
+
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {v}")
-    return v
+    try:
+        return check_tau(v)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _device(p: Parser, name: str):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,14 @@ ESTIMATORS = ("ransac", "sc2")    # matching.estimator: RANSAC (the paper's) | S
 # precise. A first stage of 6 voxels (1.5 superpoint spacings) lost ~10 points of val RR on low
 # overlap: that far out, ICP slides a right estimate onto another surface.
 ICP_DISTANCE_VOXELS = (2.0, 1.0, 0.5)
+
+
+def check_tau(tau, name: str = "tau") -> float:
+    """The Soft2Hard confidence threshold as a float; ValueError unless a real number in [0, 1),
+    the one rule (and message) of the config, the CLI, the benchmark and soft2hard."""
+    if isinstance(tau, bool) or not isinstance(tau, numbers.Real) or not 0.0 <= float(tau) < 1.0:
+        raise ValueError(f"{name} must be a number in [0, 1), got {tau!r}")
+    return float(tau)
 
 
 def icp_distances_m(voxels, voxel_size: float) -> List[float]:
@@ -211,7 +220,10 @@ class Config:
         _check(self.head.sinkhorn_iterations >= 1, "head.sinkhorn_iterations", "must be >= 1")
         _check(self.head.sinkhorn_slack in ("rpm", "ot"), "head.sinkhorn_slack",
                f"must be 'rpm' or 'ot', got {self.head.sinkhorn_slack!r}")
-        _check(0.0 <= self.matching.tau < 1.0, "matching.tau", "must be in [0, 1)")
+        try:
+            check_tau(self.matching.tau, "config key 'matching.tau'")
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         _check(0.0 <= self.matching.min_score < 1.0, "matching.min_score", "must be in [0, 1)")
         _check(len(self.matching.num_corr) >= 1, "matching.num_corr", "must list at least one top-k count")
         _check(all(k > 0 for k in self.matching.num_corr), "matching.num_corr", "must be positive")

@@ -10,6 +10,8 @@ from typing import Optional, Tuple
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from rgm_scene.config import check_tau
+
 
 def _as_numpy_matrix(C) -> np.ndarray:
     # A torch tensor implies torch is already imported; importing it here for numpy input costs ~2 s.
@@ -46,8 +48,7 @@ def soft2hard(C, tau: float, top_k: Optional[int] = None,
     default min_score 0 drops exactly those.
     A matrix with no row or no column above tau gives three empty arrays.
     """
-    if not (np.isscalar(tau) and np.isfinite(tau) and 0.0 <= float(tau) < 1.0):
-        raise ValueError(f"soft2hard: tau must be a number in [0, 1), got {tau!r}")
+    check_tau(tau, "soft2hard: tau")
     if top_k is not None and (int(top_k) != top_k or top_k < 0):
         raise ValueError(f"soft2hard: top_k must be a non-negative integer or None, got {top_k!r}")
     if isinstance(min_score, bool) or not isinstance(min_score, (int, float, np.integer, np.floating)) \

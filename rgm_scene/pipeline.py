@@ -24,7 +24,7 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from rgm_scene.config import ESTIMATORS, REFINEMENTS, Config, MatchingConfig
+from rgm_scene.config import ESTIMATORS, REFINEMENTS, Config, MatchingConfig, check_tau
 from rgm_scene.estimators import count_inliers, ransac
 from rgm_scene.geometry import apply_transform, check_cloud, voxelize
 from rgm_scene.matching import soft2hard
@@ -168,7 +168,8 @@ class Registration:
     """One registered pair: transform (4, 4) float64 mapping src into tgt (None: too few matches),
     the correspondences it came from, the network output, the voxelised clouds (N, 3) / (M, 3),
     the refinement applied ('none' | 'icp') and the estimate before it (None: failed; the field keeps
-    its name from when RANSAC was the only estimator), and the estimator that made it."""
+    its name from when RANSAC was the only estimator), the estimator that made it, and the Soft2Hard
+    tau and top-k count (num_corr) the correspondences were chosen with."""
     transform: Optional[np.ndarray]
     correspondences: Correspondences
     pair: PairOutput
@@ -177,6 +178,8 @@ class Registration:
     refine: str = "none"
     ransac_transform: Optional[np.ndarray] = None
     estimator: str = "ransac"
+    tau: Optional[float] = None
+    num_corr: Optional[int] = None
 
 
 def match(pair: PairOutput, cfg: MatchingConfig, tau: Optional[float] = None,
@@ -319,8 +322,10 @@ def register(model, src_full: np.ndarray, tgt_full: np.ndarray, cfg: Config, dev
                 for x, c, name in ((src_full, c_src, "src"), (tgt_full, c_tgt, "tgt")))
     for cloud, name in ((src, "src"), (tgt, "tgt")):
         check_superpoints(cloud, cfg, name)
+    tau = check_tau(cfg.matching.tau if tau is None else tau)
+    num_corr = max(cfg.matching.num_corr) if num_corr is None else int(num_corr)
     pair = infer(model, src, tgt, cfg, device, seed=seed)
-    corr = match(pair, cfg.matching, tau=tau, top_k=max(cfg.matching.num_corr) if num_corr is None else num_corr)
+    corr = match(pair, cfg.matching, tau=tau, top_k=num_corr)
     # the kept pass's guard ran RANSAC: its result stands for the final estimate only when that is
     # RANSAC on the same input
     if estimator == "ransac" and pair.estimate is not None and pair.estimate.reusable_for(corr, seed, device):
@@ -334,7 +339,7 @@ def register(model, src_full: np.ndarray, tgt_full: np.ndarray, cfg: Config, dev
     pair.src_nodes, pair.tgt_nodes = pair.src_nodes + c_src, pair.tgt_nodes + c_tgt
     pair.T_init = _translation(c_tgt) @ pair.T_init @ _translation(-c_src)
     return Registration(T, corr, pair, src + c_src, tgt + c_tgt, refine=refine, ransac_transform=T_ransac,
-                        estimator=estimator)
+                        estimator=estimator, tau=tau, num_corr=num_corr)
 
 
 def superpoint_count(points: np.ndarray, cfg: Config) -> int:

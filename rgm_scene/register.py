@@ -86,7 +86,7 @@ def _register_locked(outputs: OutputSet, src_path, tgt_path, checkpoint, device,
         reg = register(model, src_full, tgt_full, cfg, dev, seed=seed, tau=tau, num_corr=num_corr,
                        refine="icp" if refine else "none", estimator=estimator)
         corr = reg.correspondences
-        tau = cfg.matching.tau if tau is None else float(tau)
+        tau = reg.tau
         if reg.transform is None:
             raise RuntimeError(f"only {len(corr)} confident correspondences at tau={tau} (at least 3 needed): "
                                f"registration failed; a lower --tau keeps more")

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint
-from rgm_scene.evaluate import run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 from rgm_scene.paths import default_checkpoint, default_synth_root
 from rgm_scene.protocol import SPLITS
 from rgm_scene.report import interval_note, pct_ci
@@ -59,14 +59,13 @@ def main(argv=None) -> int:
         p.error(f"argument --checkpoint: file not found: {a.checkpoint}")
     cfg = config_from_checkpoint(load_checkpoint(a.checkpoint), a.checkpoint)
     voxel = cfg.data.voxel_size
-    common = dict(checkpoint=a.checkpoint, num_corr=[a.num_corr], device=a.device, max_pairs=a.max_pairs,
-                  progress=False, log=lambda *_: None, benchmark_root=a.benchmark_root,
-                  fragments_root=a.fragments_root)
-    rows = [_row("RANSAC only (rgm)", run_benchmark(a.split, a.data_root, a.out, method="rgm", **common), a.num_corr)]
+    base = BenchmarkRequest(a.split, a.data_root, a.out, checkpoint=a.checkpoint, num_corr=[a.num_corr],
+                            device=a.device, max_pairs=a.max_pairs, progress=False, log=lambda *_: None,
+                            benchmark_root=a.benchmark_root, fragments_root=a.fragments_root)
+    rows = [_row("RANSAC only (rgm)", run_benchmark(base), a.num_corr)]
     for sched in a.schedules:
         m = dataclasses.replace(cfg.matching, icp_distance_voxels=list(sched))
-        res = run_benchmark(a.split, a.data_root, a.out, method="rgm+icp", cfg=dataclasses.replace(cfg, matching=m),
-                            **common)
+        res = run_benchmark(dataclasses.replace(base, method="rgm+icp", cfg=dataclasses.replace(cfg, matching=m)))
         rows.append(_row(",".join(f"{f:g}" for f in sched), res, a.num_corr))
     out = Path(a.out)
     (out / "ablate_icp.json").write_text(json.dumps(rows, indent=2))

@@ -31,7 +31,7 @@ from typing import Dict, List, Optional
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # real_pairs beside this script
 
 from rgm_scene.config import ConfigError, load_config, parse_overrides  # noqa: E402
-from rgm_scene.evaluate import run_benchmark  # noqa: E402
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark  # noqa: E402
 from rgm_scene.logs import command_logging  # noqa: E402
 from rgm_scene.paths import shared_3dmatch  # noqa: E402
 from rgm_scene.protocol import RR_THRESHOLD, SPLITS  # noqa: E402
@@ -219,9 +219,10 @@ def run(a) -> int:
             if not a.val_only:
                 entry["test"] = {}
                 for split in a.splits:
-                    r = run_benchmark(split, bench_root, out / f"bench_{arm}" / split, checkpoint=ckpt,
-                                      num_corr=a.num_corr, device=cfg.train.device, max_pairs=a.max_pairs,
-                                      progress=False, log=lambda *_: None, replace_stale=True)
+                    req = BenchmarkRequest(split, bench_root, out / f"bench_{arm}" / split, checkpoint=ckpt,
+                                           num_corr=a.num_corr, device=cfg.train.device, max_pairs=a.max_pairs,
+                                           progress=False, log=lambda *_: None, replace_stale=True)
+                    r = run_benchmark(req)
                     entry["test"][split] = r["per_num_corr"]
                 if pairs is None:
                     entry["real_pairs"] = {"skipped": real_skip}

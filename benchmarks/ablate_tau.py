@@ -11,7 +11,7 @@ import json
 import math
 from pathlib import Path
 
-from rgm_scene.evaluate import run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 from rgm_scene.paths import default_checkpoint, default_synth_root
 from rgm_scene.protocol import SPLITS
 from rgm_scene.report import interval_note, pct_ci
@@ -35,10 +35,11 @@ def main(argv=None):
 
     rows = []
     for tau in a.taus:
-        res = run_benchmark(a.split, a.data_root, a.out, checkpoint=a.checkpoint, tau=tau,
-                            num_corr=[a.num_corr], device=a.device, max_pairs=a.max_pairs,
-                            progress=False, log=lambda *_: None, benchmark_root=a.benchmark_root,
-                            fragments_root=a.fragments_root)
+        req = BenchmarkRequest(a.split, a.data_root, a.out, checkpoint=a.checkpoint, tau=tau,
+                               num_corr=[a.num_corr], device=a.device, max_pairs=a.max_pairs,
+                               progress=False, log=lambda *_: None, benchmark_root=a.benchmark_root,
+                               fragments_root=a.fragments_root)
+        res = run_benchmark(req)
         r = res["per_num_corr"][str(a.num_corr)]
         rows.append({"tau": tau, "FMR": r["FMR"], "IR": r["IR"], "RR": r["RR"],
                      "FMR_ci": r["FMR_ci"], "IR_ci": r["IR_ci"], "RR_ci": r["RR_ci"], "bootstrap": r["bootstrap"],

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rgm_scene.evaluate import read_rows
+from rgm_scene.benchmark import read_rows
 from rgm_scene.report import summarise
 
 DGR_RRE_DEG, DGR_RTE_M = 15.0, 0.30

@@ -1,6 +1,6 @@
 """Per-stage seconds of RGM on real pairs and on SynthMatch, with FPFH + RANSAC timed in the same run.
 
-Stages, as the benchmark runs them (rgm_scene.evaluate): data (load + voxelise), network (every
+Stages, as the benchmark runs them (rgm_scene.benchmark): data (load + voxelise), network (every
 test-time pass, pyramids included), pre-alignment (the test-time Soft2Hard + RANSAC and guard),
 Soft2Hard (final, one top-k), RANSAC (final; 0 when the kept pass's guard already ran it on the
 same matches), total; FPFH: load + Open3D FPFH + RANSAC (``--method fpfh``'s register_fpfh).
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
 
     from rgm_scene.checkpoint import load_model
 
-    model, cfg, dev = load_model(a.checkpoint, a.device)
+    model, cfg, dev, _ = load_model(a.checkpoint, a.device)
     m = cfg.matching
     changes = {k: v for k, v in (("ransac_confidence", a.ransac_confidence),
                                  ("test_time_iterations", a.test_time_iterations)) if v is not None}

@@ -52,7 +52,7 @@ def main(argv=None) -> dict:
     flush_denormals()   # as the commands run
     src = np.load(Path(a.pair) / "src.npy").astype(np.float64)
     tgt = np.load(Path(a.pair) / "tgt.npy").astype(np.float64)
-    model, cfg, dev = load_model(a.checkpoint, "cpu")
+    model, cfg, dev, _ = load_model(a.checkpoint, "cpu")
     t0 = time.process_time()
     reg = register(model, src, tgt, cfg, dev, refine="icp")
     t_register = time.process_time() - t0

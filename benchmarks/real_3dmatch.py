@@ -173,16 +173,17 @@ def plan_rows(splits, methods, voxels, orientations, seed) -> List[Row]:
 
 def run_row(row: Row, bench: Path, frags: Path, out: Path, a) -> dict:
     """rgm-benchmark's run_benchmark for one row, in ``<out>/<split>/<label>``; results.json's content."""
-    from rgm_scene.evaluate import run_benchmark
+    from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 
     cfg = None
     if row.method == "fpfh":
         base = Config()
         cfg = dataclasses.replace(base, data=dataclasses.replace(base.data, voxel_size=row.voxel))
-    return run_benchmark(row.split, None, out / row.split / row.label, method=row.method, checkpoint=a.checkpoint,
-                         num_corr=[a.num_corr] if row.method == "rgm" else None, device=a.device, cfg=cfg,
-                         max_pairs=a.max_pairs, progress=not a.no_progress, benchmark_root=bench,
-                         fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate)
+    return run_benchmark(BenchmarkRequest(
+        row.split, None, out / row.split / row.label, method=row.method, checkpoint=a.checkpoint,
+        num_corr=[a.num_corr] if row.method == "rgm" else None, device=a.device, cfg=cfg,
+        max_pairs=a.max_pairs, progress=not a.no_progress, benchmark_root=bench,
+        fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate))
 
 
 def _summary(results: dict) -> dict:

@@ -102,7 +102,7 @@ def rgm_registerer(checkpoint, device="auto", refine: str = "none") -> Register:
     from rgm_scene.checkpoint import load_model
     from rgm_scene.pipeline import register as rgm_register
 
-    model, cfg, dev = load_model(checkpoint, device)
+    model, cfg, dev, _ = load_model(checkpoint, device)
 
     def register(src, tgt, seed):
         t0 = time.perf_counter()

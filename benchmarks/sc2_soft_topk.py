@@ -5,8 +5,8 @@ split's inference cache; for the val folders of benchmarks/val_benchmark.py.
     python benchmarks/sc2_soft_topk.py --split Synth3DLoMatch --data-root VAL_FOLDERS --out OUT
         [--num-corr 250 1000 2500]
 
-The hard arm is the benchmark's own rgm-sc2 rows (``run_benchmark(estimator="sc2")``, which also
-makes the cache); the soft arm reads that cache only. Both are scored by report.score_pair, so IR
+The hard arm is the benchmark's own rgm-sc2 rows (a BenchmarkRequest with ``estimator="sc2"``, which
+also makes the cache); the soft arm reads that cache only. Both are scored by report.score_pair, so IR
 and FMR are of each arm's own candidates.
 """
 import argparse
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint
-from rgm_scene.evaluate import benchmark_records, cache_path, run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, benchmark_records, cache_path, run_benchmark
 from rgm_scene.paths import default_checkpoint, default_synth_root
 from rgm_scene.pipeline import PairOutput
 from rgm_scene.protocol import SPLITS
@@ -59,9 +59,9 @@ def main(argv=None) -> int:
     if any(k < 3 for k in a.num_corr):
         p.error("argument --num-corr: at least 3")
     cfg = config_from_checkpoint(load_checkpoint(a.checkpoint), a.checkpoint)
-    hard = run_benchmark(a.split, a.data_root, a.out, checkpoint=a.checkpoint, num_corr=a.num_corr,
-                         device=a.device, max_pairs=a.max_pairs, progress=False, estimator="sc2",
-                         benchmark_root=a.benchmark_root, fragments_root=a.fragments_root)
+    hard = run_benchmark(BenchmarkRequest(a.split, a.data_root, a.out, checkpoint=a.checkpoint, num_corr=a.num_corr,
+                                          device=a.device, max_pairs=a.max_pairs, progress=False, estimator="sc2",
+                                          benchmark_root=a.benchmark_root, fragments_root=a.fragments_root))
     records = benchmark_records(a.split, Path(a.benchmark_root or a.data_root))[:a.max_pairs]
     params = cfg.matching.sc2_params()
     out = {"split": a.split, "checkpoint": a.checkpoint, "tau": hard["tau"], "arms": []}

@@ -6,9 +6,12 @@ same architecture and a mismatched model is reported instead of half-loaded.
 """
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 import tempfile
 from pathlib import Path
+from typing import Tuple
 
 import torch
 
@@ -44,15 +47,17 @@ def save_checkpoint(path, payload: dict) -> None:
         raise
 
 
-def load_checkpoint(path, map_location="cpu") -> dict:
-    """Read and sanity-check a checkpoint; errors name the file and the problem."""
+def read_checkpoint(path, map_location="cpu") -> Tuple[dict, str]:
+    """(the checkpoint, sha256 hex digest of its file), the file read once; errors name the file
+    and the problem."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
-    if path.stat().st_size == 0:
+    data = path.read_bytes()
+    if not data:
         raise CheckpointError(f"checkpoint {path} is corrupt: the file is empty")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        ckpt = torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for truncated or foreign files
         raise CheckpointError(f"checkpoint {path} is corrupt or not a safe rgm-scene checkpoint "
                               f"({_load_error(exc)})") from None
@@ -61,7 +66,12 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     for key in ("model", "config"):
         if key not in ckpt:
             raise CheckpointError(f"checkpoint {path} has no '{key}' entry")
-    return ckpt
+    return ckpt, hashlib.sha256(data).hexdigest()
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """Read and sanity-check a checkpoint; errors name the file and the problem."""
+    return read_checkpoint(path, map_location)[0]
 
 
 def _load_error(exc: Exception) -> str:
@@ -104,20 +114,28 @@ def export_for_inference(src, dst) -> None:
 
 
 def trained_scenes(checkpoint) -> list:
-    """The scenes of the pairs a checkpoint was trained on, as training recorded them; [] for a
-    checkpoint written before the record existed (the shipped SynthMatch ones: synthetic scenes)."""
-    return list(load_checkpoint(checkpoint).get("trained_scenes", []))
+    """The scenes of the pairs a checkpoint (a path, or a checkpoint read already) was trained on,
+    as training recorded them; [] for a checkpoint written before the record existed (the shipped
+    SynthMatch ones: synthetic scenes)."""
+    ckpt = checkpoint if isinstance(checkpoint, dict) else load_checkpoint(checkpoint)
+    return list(ckpt.get("trained_scenes", []))
 
 
-def load_model(checkpoint, device="auto"):
-    """(model on its device, its config, device) from a checkpoint; ``device`` is a name or a
-    torch.device."""
+def model_from_checkpoint(ckpt: dict, device="auto", path="checkpoint"):
+    """(model on its device, its config, device) from a checkpoint read already (read_checkpoint);
+    ``device`` is a name or a torch.device, ``path`` names the file in errors."""
     from rgm_scene.network import RGMNetwork  # lazy: the network imports the whole model stack
     from rgm_scene.runtime import resolve_device
 
-    ckpt = load_checkpoint(checkpoint)
-    cfg = config_from_checkpoint(ckpt, checkpoint)
+    cfg = config_from_checkpoint(ckpt, path)
     dev = resolve_device(device)
     model = RGMNetwork(cfg)
-    load_model_weights(model, ckpt, checkpoint)
+    load_model_weights(model, ckpt, path)
     return model.to(dev), cfg, dev
+
+
+def load_model(checkpoint, device="auto"):
+    """(model on its device, its config, device, sha256 hex digest of the checkpoint file) from a
+    checkpoint file, read once; ``device`` is a name or a torch.device."""
+    ckpt, sha256 = read_checkpoint(checkpoint)
+    return (*model_from_checkpoint(ckpt, device, checkpoint), sha256)

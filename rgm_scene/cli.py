@@ -220,7 +220,7 @@ def benchmark_main(argv=None):
     from pathlib import Path
 
     from rgm_scene.config import load_config
-    from rgm_scene.evaluate import run_benchmark
+    from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
     from rgm_scene.report import format_table
     from rgm_scene.runtime import flush_denormals
 
@@ -242,13 +242,14 @@ def benchmark_main(argv=None):
     _device(p, a.device)
     with p.logging_for(a):
         cfg = _run(p.prog, load_config, a.config, rgm=split_method(a.method)[0] == "rgm") if a.config else None
-        results = _run(p.prog, run_benchmark, a.split, root, a.out, method=a.method, checkpoint=a.checkpoint,
-                       tau=a.tau, num_corr=a.num_corr, device=a.device, cfg=cfg, max_pairs=a.max_pairs,
-                       progress=not (a.no_progress or a.quiet), replace_stale=a.replace_stale_cache,
-                       export_corr=a.export_corr, benchmark_root=a.benchmark_root,
-                       fragments_root=a.fragments_root, num_workers=a.num_workers, rotate=a.rotate,
-                          estimator=a.estimator,
-                          fragment_cache_mb=a.fragment_cache_mb, allow_seen_scenes=a.allow_seen_scenes)
+        request = BenchmarkRequest(a.split, root, a.out, method=a.method, checkpoint=a.checkpoint, tau=a.tau,
+                                   num_corr=a.num_corr, device=a.device, cfg=cfg, max_pairs=a.max_pairs,
+                                   progress=not (a.no_progress or a.quiet), replace_stale=a.replace_stale_cache,
+                                   export_corr=a.export_corr, benchmark_root=a.benchmark_root,
+                                   fragments_root=a.fragments_root, num_workers=a.num_workers, rotate=a.rotate,
+                                   estimator=a.estimator, fragment_cache_mb=a.fragment_cache_mb,
+                                   allow_seen_scenes=a.allow_seen_scenes)
+        results = _run(p.prog, run_benchmark, request)
     if results is not None:  # None on torchrun ranks other than 0
         print(format_table(results))
         low = {k: s["low_confidence"] for k, s in results["per_num_corr"].items() if s["low_confidence"]}

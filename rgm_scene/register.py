@@ -74,7 +74,7 @@ def _register_locked(outputs: OutputSet, src_path, tgt_path, checkpoint, device,
     """register_files' work under the lock of outputs.folder: (summary, show_alignment's arguments)."""
     with output_lock(outputs.folder, "rgm-register"):
         outputs.clear_previous()
-        model, cfg, dev = load_model(checkpoint, device)
+        model, cfg, dev, _ = load_model(checkpoint, device)
         if max_superpoints is not None:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, max_superpoints=int(max_superpoints)))
         # float64: the pipeline centres each cloud before the float32 network sees it

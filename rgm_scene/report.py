@@ -23,8 +23,8 @@ from rgm_scene.protocol import FMR_THRESHOLD, RR_THRESHOLD
 
 
 # The layout of a summary (results.json's per_num_corr entries). Apart from RESULTS_VERSION in
-# evaluate.py, which marks per-pair rows and caches stale: a summary is recomputed from the rows on
-# every run, so a layout change needs no rerun. 2: FMR_ci / IR_ci / RR_ci and bootstrap.
+# benchmark/run.py, which marks per-pair rows and caches stale: a summary is recomputed from the rows
+# on every run, so a layout change needs no rerun. 2: FMR_ci / IR_ci / RR_ci and bootstrap.
 # 3: low_confidence, low_confidence_fraction, unrated.
 SUMMARY_VERSION = 3
 

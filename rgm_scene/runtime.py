@@ -1,7 +1,7 @@
 """Runtime concerns shared by training and the benchmark: device choice, torch.distributed and the
 DataLoader workers that build batches beside the network.
 
-Kept apart so that ``train``, ``checkpoint`` and ``evaluate`` depend on this module, never on each
+Kept apart so that ``train``, ``checkpoint`` and ``benchmark`` depend on this module, never on each
 other's internals.
 """
 from __future__ import annotations

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from harness_utils import tiny_config_file
-from rgm_scene import evaluate
+from rgm_scene.benchmark import cache as bench_cache
 from rgm_scene.checkpoint import CheckpointError
 from rgm_scene.cli import benchmark_main, register_main
-from rgm_scene.evaluate import run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 
 SPLIT = "Synth3DMatch"
 
@@ -21,8 +21,8 @@ def setup(tiny_setup):
 
 def _run(setup, out, **kw):
     root, ckpt, cfg = setup
-    return run_benchmark(SPLIT, root, out, checkpoint=ckpt, cfg=cfg, progress=False,
-                         log=lambda *_: None, **kw)
+    return run_benchmark(BenchmarkRequest(SPLIT, root, out, checkpoint=ckpt, cfg=cfg, progress=False,
+                                          log=lambda *_: None, **kw))
 
 
 def test_outputs_and_cache_reuse(setup, tmp_path):
@@ -54,7 +54,7 @@ def test_outputs_and_cache_reuse(setup, tmp_path):
 
 def test_interrupted_run_resumes_to_the_same_results(setup, tmp_path, monkeypatch):
     _run(setup, tmp_path / "ref")
-    real = evaluate.infer
+    real = bench_cache.infer
     calls = {"n": 0}
 
     def flaky(*a, **k):
@@ -63,10 +63,10 @@ def test_interrupted_run_resumes_to_the_same_results(setup, tmp_path, monkeypatc
         calls["n"] += 1
         return real(*a, **k)
 
-    monkeypatch.setattr(evaluate, "infer", flaky)
+    monkeypatch.setattr(bench_cache, "infer", flaky)
     with pytest.raises(KeyboardInterrupt):
         _run(setup, tmp_path / "cut")
-    monkeypatch.setattr(evaluate, "infer", real)
+    monkeypatch.setattr(bench_cache, "infer", real)
     # A half-written line, as a kill during the registration stage would leave.
     with open(tmp_path / "cut" / "pairs.jsonl", "a") as fh:
         fh.write('{"scene": "synth-te')
@@ -80,21 +80,21 @@ def test_interrupted_run_resumes_to_the_same_results(setup, tmp_path, monkeypatc
 def test_bad_inputs(setup, tmp_path, capsys):
     root, ckpt, cfg = setup
     with pytest.raises(FileNotFoundError, match="data root not found"):
-        run_benchmark(SPLIT, tmp_path / "nowhere", tmp_path / "o", checkpoint=ckpt)
+        run_benchmark(BenchmarkRequest(SPLIT, tmp_path / "nowhere", tmp_path / "o", checkpoint=ckpt))
     with pytest.raises(ValueError, match="unknown split"):
-        run_benchmark("ETH", root, tmp_path / "o", checkpoint=ckpt)
+        run_benchmark(BenchmarkRequest("ETH", root, tmp_path / "o", checkpoint=ckpt))
     with pytest.raises(ValueError, match="unknown method"):
-        run_benchmark(SPLIT, root, tmp_path / "o", method="magic", checkpoint=ckpt)
+        run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path / "o", method="magic", checkpoint=ckpt))
     bad = tmp_path / "bad.pt"
     bad.write_bytes(ckpt.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match="corrupt"):
-        run_benchmark(SPLIT, root, tmp_path / "o2", checkpoint=bad)
+        run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path / "o2", checkpoint=bad))
     # A checkpoint whose weights do not fit its own stated architecture.
     state = torch.load(ckpt, weights_only=True)
     state["config"]["head"]["hidden_dim"] = 64
     torch.save(state, tmp_path / "mismatch.pt")
     with pytest.raises(CheckpointError, match="does not match the model"):
-        run_benchmark(SPLIT, root, tmp_path / "o3", checkpoint=tmp_path / "mismatch.pt")
+        run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path / "o3", checkpoint=tmp_path / "mismatch.pt"))
     with pytest.raises(SystemExit) as stop:
         benchmark_main(["--split", "3DMatch", "--out", str(tmp_path / "o4")])
     assert stop.value.code == 2 and "is required for the real split" in capsys.readouterr().err
@@ -190,12 +190,12 @@ def test_cache_of_another_checkpoint_is_refused_or_replaced(setup, tmp_path):
     torch.save(state, other)
     kw = dict(checkpoint=other, cfg=cfg, progress=False, log=lambda *_: None)
     with pytest.raises(ValueError, match="checkpoint_sha256"):
-        run_benchmark(SPLIT, root, tmp_path, **kw)
-    res2 = run_benchmark(SPLIT, root, tmp_path, replace_stale=True, **kw)
+        run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, **kw))
+    res2 = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, replace_stale=True, **kw))
     # the new checkpoint ran on every pair, and no stale per-pair row survived
     assert res2["stats"]["network_calls"] == 2 * n
     assert len((tmp_path / "pairs.jsonl").read_text().splitlines()) == 2 * n
-    res3 = run_benchmark(SPLIT, root, tmp_path, **kw)
+    res3 = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, **kw))
     assert res3["stats"]["network_calls"] == 0
 
 

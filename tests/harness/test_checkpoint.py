@@ -1,5 +1,6 @@
 """Checkpoints: atomic writes, weights_only loading, clear errors for corrupt or mismatched files."""
 
+import hashlib
 from pathlib import Path
 
 import pytest
@@ -110,7 +111,8 @@ def test_legacy_checkpoint_head_output_unchanged():
     from rgm_scene.matching import soft2hard
 
     path = LEGACY_CHECKPOINT
-    model, cfg, _ = load_model(path, "cpu")
+    model, cfg, _, sha256 = load_model(path, "cpu")
+    assert sha256 == hashlib.sha256(Path(path).read_bytes()).hexdigest()
     assert cfg.head.sinkhorn_slack == "ot" and cfg.loss.supervise_slack and cfg.matching.min_score == 0.0
     g = torch.Generator().manual_seed(0)
     fx = torch.randn(1, 40, 128, generator=g)

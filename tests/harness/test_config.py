@@ -61,6 +61,38 @@ def test_missing_key_named(tmp_path):
         load_config(_write(tmp_path, d))
 
 
+@pytest.mark.parametrize("bad", [1.0, 1.5, -0.1, float("nan"), float("inf"), "0.5", True, None])
+def test_one_tau_rule_with_one_message(tmp_path, bad):
+    """The config, the CLI, the benchmark request and soft2hard refuse the same taus with the same words."""
+    import argparse
+
+    import numpy as np
+
+    from rgm_scene.benchmark import BenchmarkRequest
+    from rgm_scene.cli import unit_interval
+    from rgm_scene.config import Config, check_tau
+    from rgm_scene.matching import soft2hard
+
+    rule = r"must be a number in \[0, 1\), got "
+    with pytest.raises(ValueError, match="^tau " + rule):
+        check_tau(bad)
+    cfg = Config()
+    cfg.matching.tau = bad
+    with pytest.raises(ConfigError, match="'matching.tau' " + rule):
+        cfg.validate()
+    if bad is not None:   # a request's None is the config's tau
+        with pytest.raises(ValueError, match="^tau " + rule):
+            BenchmarkRequest("Synth3DMatch", tmp_path, tmp_path / "out", tau=bad).validate()
+    with pytest.raises(ValueError, match="soft2hard: tau " + rule):
+        soft2hard(np.eye(3), bad)
+    if isinstance(bad, float):
+        with pytest.raises(argparse.ArgumentTypeError, match="^tau " + rule):
+            unit_interval(str(bad))
+    assert not (tmp_path / "out").exists()
+    for good in (0, 0.0, 0.7, np.float32(0.5), 0.999):
+        assert check_tau(good) == float(good)
+
+
 def test_wrong_type_and_value(tmp_path):
     d = _base()
     d["train"]["epochs"] = "ten"
@@ -182,7 +214,7 @@ def test_a_config_that_splits_the_voxel_is_refused_naming_both_keys(tmp_path, ke
 def test_the_benchmark_refuses_a_config_whose_voxel_differs_from_the_checkpoints():
     # configs/3dmatch.yaml is consistent on its own (0.025 m) but the shipped model's pyramid starts at 0.05 m
     from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint
-    from rgm_scene.evaluate import with_settings_of
+    from rgm_scene.benchmark.run import with_settings_of
     from rgm_scene.paths import default_checkpoint
 
     ckpt_cfg = config_from_checkpoint(load_checkpoint(default_checkpoint()))

@@ -10,7 +10,8 @@ from harness_utils import pair_rows
 from rgm_scene.cli import benchmark_main, register_main
 from rgm_scene.config import Config, ConfigError, from_dict, to_dict, upgrade_legacy
 from rgm_scene.data.threedmatch import load_benchmark
-from rgm_scene.evaluate import cache_identity, cache_path, run_benchmark, run_identity
+from rgm_scene.benchmark import BenchmarkRequest, cache_path, run_benchmark
+from rgm_scene.benchmark.run import cache_identity, run_identity
 from rgm_scene.pipeline import Correspondences, PairOutput, estimate, match
 from rgm_scene.sc2 import sc2
 
@@ -26,9 +27,9 @@ def setup(tiny_setup):
 def test_sc2_rows_share_the_cache_and_leave_ransac_outputs_alone(setup, tmp_path):
     root, ckpt, cfg = setup
     kw = dict(checkpoint=ckpt, cfg=cfg, tau=0.0, max_pairs=2, **QUIET)
-    plain = run_benchmark(SPLIT, root, tmp_path, **kw)
+    plain = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, **kw))
     before = {n: (tmp_path / n).read_bytes() for n in ("results.json", "results.csv", "results.md")}
-    other = run_benchmark(SPLIT, root, tmp_path, estimator="sc2", **kw)
+    other = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, estimator="sc2", **kw))
     assert plain["stats"]["network_calls"] > 0 and other["stats"]["network_calls"] == 0
     assert plain["method"] == "rgm" and "estimator" not in plain
     assert other["method"] == "rgm-sc2" and other["estimator"]["method"] == "sc2"
@@ -50,7 +51,7 @@ def test_sc2_rows_share_the_cache_and_leave_ransac_outputs_alone(setup, tmp_path
     np.testing.assert_allclose(np.reshape(s.transform, (4, 4)), sc2(corr.src, corr.tgt, cfg.matching.sc2_params()),
                                atol=1e-12)
     # a rerun with the same estimator reuses its rows
-    again = run_benchmark(SPLIT, root, tmp_path, method="rgm-sc2", **kw)
+    again = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, method="rgm-sc2", **kw))
     assert again["stats"]["pairs_registered"] == 0 and again["stats"]["rows_from_jsonl"] == 4
 
 
@@ -67,7 +68,7 @@ def test_ransac_identity_and_cache_do_not_depend_on_the_sc2_settings(setup):
 
 def test_fpfh_sc2_rows(setup, tmp_path):
     root, _, cfg = setup
-    res = run_benchmark(SPLIT, root, tmp_path, method="fpfh", estimator="sc2", cfg=cfg, max_pairs=1, **QUIET)
+    res = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, method="fpfh", estimator="sc2", cfg=cfg, max_pairs=1, **QUIET))
     assert res["method"] == "fpfh-sc2" and (tmp_path / "fpfh-sc2" / "results.json").is_file()
     (row,) = pair_rows(tmp_path)
     assert row.method == "fpfh-sc2" and "fpfh_sc2" in row.seconds and row.transform is not None
@@ -83,8 +84,8 @@ def test_cli_flags_and_errors(setup, tmp_path, capsys):
         benchmark_main(["--split", SPLIT, "--data-root", str(root), "--out", str(out), "--estimator", "magsac"])
     assert stop.value.code == 2 and "--estimator" in capsys.readouterr().err
     with pytest.raises(ValueError, match="names the estimator sc2"):
-        run_benchmark(SPLIT, root, tmp_path / "c", method="rgm-sc2", estimator="ransac", checkpoint=ckpt,
-                      cfg=cfg, **QUIET)
+        run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path / "c", method="rgm-sc2", estimator="ransac", checkpoint=ckpt,
+                                       cfg=cfg, **QUIET))
     assert not (tmp_path / "c").exists()      # refused before any work
     src, tgt = (root / "synth-test-000" / f"cloud_bin_{k}.npy" for k in (1, 0))
     register_main([str(src), str(tgt), "--checkpoint", str(ckpt), "--out", str(tmp_path / "r"), "--tau", "0.0",

@@ -73,7 +73,7 @@ def test_no_import_cycle():
 def test_backbone_does_not_import_the_method():
     graph = import_graph("rgm_scene")
     assert "kpconv.fcn" in graph["rgm_scene.network"]  # the graph sees imports across packages
-    assert "rgm_scene.pipeline" in graph["rgm_scene.evaluate"]
+    assert "rgm_scene.pipeline" in graph["rgm_scene.benchmark.rows"]
     assert all(not d.startswith("rgm_scene") for deps in import_graph("kpconv").values() for d in deps)
 
 
@@ -92,7 +92,7 @@ def test_registration_path_does_not_import_the_generator():
     never import it (the CLI reaches it only inside ``synthmatch_main``)."""
     graph = import_graph("rgm_scene")
     assert "rgm_scene.synthmatch.room" in graph["rgm_scene.synthmatch.scene"]   # the graph sees the package
-    for entry in ("rgm_scene.pipeline", "rgm_scene.evaluate", "rgm_scene.register", "rgm_scene.train",
+    for entry in ("rgm_scene.pipeline", "rgm_scene.benchmark", "rgm_scene.register", "rgm_scene.train",
                   "rgm_scene.checkpoint", "rgm_scene.data.threedmatch"):
         reached = _closure(graph, entry)
         assert not {m for m in reached if m.startswith("rgm_scene.synthmatch")}, entry

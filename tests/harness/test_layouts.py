@@ -15,7 +15,7 @@ import torch
 from harness_utils import tiny_config_file
 from rgm_scene.config import load_config
 from rgm_scene.data.threedmatch import load_benchmark, load_pair_list
-from rgm_scene.evaluate import run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 from rgm_scene.train import train
 
 SCENE = "sun3d-hotel_umd-maryland_hotel3"
@@ -50,8 +50,8 @@ def test_layout_in_place(layout, shared_3dmatch, checkpoint, tmp_path):
         for k in (r.i, r.j):
             _fragment(base / frags / SCENE / f"cloud_bin_{k}.pth", k)
     out = tmp_path / "out"
-    res = run_benchmark("3DMatch", None, out, checkpoint=ckpt, max_pairs=2, benchmark_root=base / bench,
-                        fragments_root=base / frags, progress=False, log=lambda *_: None)
+    res = run_benchmark(BenchmarkRequest("3DMatch", None, out, checkpoint=ckpt, max_pairs=2, benchmark_root=base / bench,
+                                         fragments_root=base / frags, progress=False, log=lambda *_: None))
     assert res["n_pairs_all"] == 2 and (out / "est_traj" / "3DMatch").is_dir()
 
     # one training step from the layout's own (real) val pair list, cut to its first pairs

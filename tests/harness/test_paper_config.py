@@ -7,7 +7,7 @@ import yaml
 
 from rgm_scene.checkpoint import load_checkpoint
 from rgm_scene.config import load_config
-from rgm_scene.evaluate import run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 from rgm_scene.train import train
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -32,8 +32,8 @@ def test_paper_config_trains_a_step_and_benchmarks_a_pair(tiny_setup, tmp_path):
     ckpt = tmp_path / "train" / "last.pt"
     stored = load_checkpoint(ckpt)
     assert stored["config"]["head"]["sinkhorn_slack"] == "rpm"
-    out = run_benchmark("Synth3DMatch", root, tmp_path / "bench", checkpoint=ckpt, device="cpu",
-                        cfg=cfg, max_pairs=1, progress=False, num_corr=[250])
+    out = run_benchmark(BenchmarkRequest("Synth3DMatch", root, tmp_path / "bench", checkpoint=ckpt, device="cpu",
+                                         cfg=cfg, max_pairs=1, progress=False, num_corr=[250]))
     assert out["n_pairs_all"] == 1 and out["per_num_corr"]["250"]["n_pairs_all"] == 1
     rows = [line for line in (tmp_path / "bench" / "pairs.jsonl").read_text().splitlines() if line]
     assert len(rows) == 1 and '"method": "rgm"' in rows[0]

@@ -10,7 +10,7 @@ from harness_utils import pair_rows, tiny_config_file
 from rgm_scene.cli import benchmark_main, register_main
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
 from rgm_scene.geometry import voxelize
-from rgm_scene.evaluate import cache_path, run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, cache_path, run_benchmark
 from rgm_scene.pipeline import PairOutput
 from rgm_scene.refine import refine_icp
 
@@ -26,8 +26,8 @@ def setup(tiny_setup):
 def test_rgm_and_rgm_icp_rows_and_outputs_stay_apart(setup, tmp_path):
     root, ckpt, cfg = setup
     kw = dict(checkpoint=ckpt, cfg=cfg, tau=0.0, max_pairs=2, **QUIET)
-    plain = run_benchmark(SPLIT, root, tmp_path, method="rgm", **kw)
-    refined = run_benchmark(SPLIT, root, tmp_path, method="rgm+icp", **kw)
+    plain = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, method="rgm", **kw))
+    refined = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, method="rgm+icp", **kw))
     # one cache serves both: the refinement acts after it
     assert plain["stats"]["network_calls"] > 0 and refined["stats"]["network_calls"] == 0
     assert plain["method"] == "rgm" and plain["refine"] is None
@@ -61,13 +61,13 @@ def test_rgm_and_rgm_icp_rows_and_outputs_stay_apart(setup, tmp_path):
     np.testing.assert_allclose(np.reshape(by["rgm+icp"][key].transform, (4, 4)), T, atol=1e-9)
     assert not np.allclose(T, np.reshape(r.transform, (4, 4)), atol=1e-6)   # ICP did move it
     # a rerun of either label reuses its own rows only
-    again = run_benchmark(SPLIT, root, tmp_path, method="rgm+icp", **kw)
+    again = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, method="rgm+icp", **kw))
     assert again["stats"]["rows_from_jsonl"] == 4 and again["stats"]["pairs_registered"] == 0
 
 
 def test_fpfh_icp_has_its_own_label(setup, tmp_path):
     root, _, cfg = setup
-    res = run_benchmark(SPLIT, root, tmp_path, method="fpfh+icp", cfg=cfg, max_pairs=1, **QUIET)
+    res = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, method="fpfh+icp", cfg=cfg, max_pairs=1, **QUIET))
     assert res["method"] == "fpfh+icp" and res["tau"] is None
     rows = pair_rows(tmp_path)
     assert [r.method for r in rows] == ["fpfh+icp"] and "icp" in rows[0].seconds

@@ -20,7 +20,8 @@ from rgm_scene.checkpoint import CheckpointError, load_checkpoint, load_model, s
 from rgm_scene.config import load_config
 from rgm_scene.data.gt_files import read_gt_log, write_gt_log
 from rgm_scene.data.threedmatch import load_fragment
-from rgm_scene.evaluate import output_lock, run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
+from rgm_scene.outputs import output_lock
 from rgm_scene.pipeline import PairOutput, register
 from rgm_scene.report import PairRow
 from rgm_scene.train import train
@@ -36,7 +37,7 @@ def setup(tiny_setup):
 
 def _bench(setup, out, cfg=None, **kw):
     root, ckpt, base = setup
-    return run_benchmark(SPLIT, kw.pop("root", root), out, checkpoint=ckpt, cfg=cfg or base, **QUIET, **kw)
+    return run_benchmark(BenchmarkRequest(SPLIT, kw.pop("root", root), out, checkpoint=ckpt, cfg=cfg or base, **QUIET, **kw))
 
 
 def _with_matching(cfg, **changes):
@@ -80,10 +81,10 @@ def test_ransac_change_recomputes_rows(setup, tmp_path):
 def test_fpfh_rows_follow_their_settings(setup, tmp_path):
     root, _, cfg = setup
     kw = dict(method="fpfh", max_pairs=2, **QUIET)
-    run_benchmark(SPLIT, root, tmp_path, cfg=cfg, **kw)
-    res = run_benchmark(SPLIT, root, tmp_path, cfg=_with_matching(cfg, ransac_max_iteration=50), **kw)
+    run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, cfg=cfg, **kw))
+    res = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, cfg=_with_matching(cfg, ransac_max_iteration=50), **kw))
     assert res["stats"]["pairs_registered"] == 2 and res["stats"]["rows_from_jsonl"] == 0
-    res = run_benchmark(SPLIT, root, tmp_path, cfg=_with_matching(cfg, ransac_max_iteration=50), **kw)
+    res = run_benchmark(BenchmarkRequest(SPLIT, root, tmp_path, cfg=_with_matching(cfg, ransac_max_iteration=50), **kw))
     assert res["stats"]["pairs_registered"] == 0 and res["stats"]["rows_from_jsonl"] == 2
 
 
@@ -98,9 +99,9 @@ def test_bad_benchmark_arguments_fail_before_work(setup, tmp_path, args, word):
     _one_line_error(proc, 2, word)
     assert not out.exists()
     with pytest.raises(ValueError, match="num_corr"):
-        run_benchmark(SPLIT, root, out, checkpoint=ckpt, num_corr=[-20], **QUIET)
+        run_benchmark(BenchmarkRequest(SPLIT, root, out, checkpoint=ckpt, num_corr=[-20], **QUIET))
     with pytest.raises(ValueError, match="tau"):
-        run_benchmark(SPLIT, root, out, checkpoint=ckpt, tau=1.5, **QUIET)
+        run_benchmark(BenchmarkRequest(SPLIT, root, out, checkpoint=ckpt, tau=1.5, **QUIET))
     assert not out.exists()
 
 
@@ -133,10 +134,12 @@ def test_changed_ground_truth_recomputes_every_metric(setup, tmp_path):
 # 4. Inputs cast to float32 without a word
 def test_far_clouds_are_centred_or_refused(setup, tmp_path):
     root, ckpt, _ = setup
-    model, cfg, dev = load_model(ckpt, "cpu")
+    model, cfg, dev, _ = load_model(ckpt, "cpu")
     src = load_fragment(root / "synth-test-000" / "cloud_bin_1.npy").astype(np.float64)
     tgt = load_fragment(root / "synth-test-000" / "cloud_bin_0.npy").astype(np.float64)
     near = register(model, src, tgt, cfg, dev, tau=0.0)
+    # the registration records the Soft2Hard settings it used (num_corr: the config's largest top-k)
+    assert (near.tau, near.num_corr) == (0.0, max(cfg.matching.num_corr)) and len(near.correspondences) <= near.num_corr
     off_s, off_t = np.array([1e6, -2e6, 3e5]), np.array([-1e6, 4e5, 1e6])
     far = register(model, src + off_s, tgt + off_t, cfg, dev, tau=0.0)
     A, B = np.eye(4), np.eye(4)

@@ -393,11 +393,11 @@ def test_register_reports_its_confidence_and_strict_fails_on_low(tiny_setup, tmp
 def test_benchmark_rows_carry_the_evidence(tiny_setup, tmp_path):
     import json
 
-    from rgm_scene.evaluate import run_benchmark
+    from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 
     root, ckpt, cfg = tiny_setup
-    run_benchmark("Synth3DMatch", root, tmp_path / "b", checkpoint=ckpt, cfg=cfg, max_pairs=2, progress=False,
-                  log=lambda *_: None, num_workers=0)
+    run_benchmark(BenchmarkRequest("Synth3DMatch", root, tmp_path / "b", checkpoint=ckpt, cfg=cfg, max_pairs=2, progress=False,
+                                   log=lambda *_: None, num_workers=0))
     rows = [json.loads(ln) for ln in (tmp_path / "b" / "pairs.jsonl").read_text().splitlines()]
     assert rows
     for r in rows:

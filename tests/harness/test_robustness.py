@@ -95,7 +95,7 @@ def test_fuzz_metadata(setup, tmp_path):
 
 def test_fuzz_clouds(setup, tmp_path):
     root, ckpt = setup
-    model, cfg, dev = load_model(ckpt, "cpu")
+    model, cfg, dev, _ = load_model(ckpt, "cpu")
     rng = np.random.default_rng(1)
     tgt = load_fragment(root / "synth-test-000" / "cloud_bin_0.npy")
     good = load_fragment(root / "synth-test-000" / "cloud_bin_1.npy")

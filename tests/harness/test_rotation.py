@@ -16,7 +16,7 @@ from harness_utils import RADIUS, gt_correspondences as _gt_correspondences, mak
 from rgm_scene.cli import benchmark_main
 from rgm_scene.data.threedmatch import load_benchmark
 from rgm_scene.geometry import apply_transform, inverse_transform, rotation_angle
-from rgm_scene.evaluate import load_pair, run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, load_pair, run_benchmark
 from rgm_scene.metrics import correspondence_rmse, official_rmse
 from rgm_scene.rotation import pair_rotation, rotated_records, target_motions
 
@@ -103,8 +103,8 @@ def test_rotated_benchmark_run_and_cache_identity(tiny, tmp_path):
     make_root(root)
 
     def run(out, rotate, **kw):
-        return run_benchmark("3DMatch", root, out, checkpoint=ckpt, cfg=cfg, progress=False,
-                             log=lambda *_: None, rotate=rotate, **kw)
+        return run_benchmark(BenchmarkRequest("3DMatch", root, out, checkpoint=ckpt, cfg=cfg, progress=False,
+                                              log=lambda *_: None, rotate=rotate, **kw))
 
     plain = run(tmp_path / "a", None)
     assert plain["rotate"] is None and "rotate" not in plain["identity"]

@@ -5,7 +5,7 @@ import pytest
 
 from harness_utils import make_3dmatch_root
 from rgm_scene.checkpoint import load_checkpoint, trained_scenes
-from rgm_scene.evaluate import run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 from rgm_scene.paths import default_checkpoint
 
 
@@ -17,10 +17,10 @@ def test_seen_scene_is_refused_before_any_work_and_labelled_when_allowed(tiny_se
     make_3dmatch_root(root, scene=seen[0])
     out = tmp_path / "out"
     with pytest.raises(ValueError, match=f"trained on 1 scene.*{seen[0]}.*--allow-seen-scenes"):
-        run_benchmark("3DMatch", root, out, checkpoint=ckpt, num_corr=[50], device="cpu", progress=False)
+        run_benchmark(BenchmarkRequest("3DMatch", root, out, checkpoint=ckpt, num_corr=[50], device="cpu", progress=False))
     assert not out.exists()  # refused before the out folder and its lock
-    res = run_benchmark("3DMatch", root, out, checkpoint=ckpt, num_corr=[50], device="cpu", progress=False,
-                        allow_seen_scenes=True)
+    res = run_benchmark(BenchmarkRequest("3DMatch", root, out, checkpoint=ckpt, num_corr=[50], device="cpu", progress=False,
+                                         allow_seen_scenes=True))
     assert res["scored_on_trained_scenes"] == [seen[0]]
     assert json.loads((out / "results.json").read_text())["scored_on_trained_scenes"] == [seen[0]]
 
@@ -29,8 +29,8 @@ def test_unseen_scene_and_unrecorded_checkpoint_run(tiny_setup, tmp_path):
     _, ckpt, _ = tiny_setup
     root = tmp_path / "bench"
     make_3dmatch_root(root, scene="never-trained-on")
-    res = run_benchmark("3DMatch", root, tmp_path / "out", checkpoint=ckpt, num_corr=[50], device="cpu",
-                        progress=False)
+    res = run_benchmark(BenchmarkRequest("3DMatch", root, tmp_path / "out", checkpoint=ckpt, num_corr=[50], device="cpu",
+                                         progress=False))
     assert res["scored_on_trained_scenes"] == []
     # the shipped checkpoint predates the record: nothing to refuse
     assert trained_scenes(default_checkpoint()) == []

@@ -5,10 +5,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rgm_scene import evaluate
-from rgm_scene.data.threedmatch import load_fragment
+from rgm_scene.benchmark import benchmark_records, rows as bench_rows
+from rgm_scene.benchmark.run import cache_identity, run_identity
+from rgm_scene.data.threedmatch import fragment_path, load_fragment
 from rgm_scene.geometry import voxelize
-from rgm_scene.evaluate import read_rows, run_benchmark
+from rgm_scene.pipeline import PairOutput, match
+from rgm_scene.benchmark import BenchmarkRequest, read_rows, run_benchmark
 from rgm_scene.fragment_cache import FragmentCache, LRUCache, file_digest
 
 SPLIT = "Synth3DMatch"
@@ -21,8 +23,8 @@ def setup(tiny_setup):
 
 def _run(setup, out, cfg=None, **kw):
     root, ckpt, cfg0 = setup
-    return run_benchmark(SPLIT, root, out, checkpoint=ckpt, cfg=cfg or cfg0, progress=False,
-                         log=lambda *_: None, **kw)
+    return run_benchmark(BenchmarkRequest(SPLIT, root, out, checkpoint=ckpt, cfg=cfg or cfg0, progress=False,
+                                          log=lambda *_: None, **kw))
 
 
 def _rows(out):
@@ -38,13 +40,13 @@ def _rows(out):
 def _count_ransacs(monkeypatch) -> list:
     """The correspondence counts of the benchmark's stage-2 RANSAC calls, in order."""
     calls = []
-    real = evaluate.estimate
+    real = bench_rows.estimate
 
     def counting(corr, *a, **k):
         calls.append(len(corr))
         return real(corr, *a, **k)
 
-    monkeypatch.setattr(evaluate, "estimate", counting)
+    monkeypatch.setattr(bench_rows, "estimate", counting)
     return calls
 
 
@@ -53,7 +55,7 @@ def test_one_ransac_per_distinct_correspondence_set(setup, tmp_path, monkeypatch
     RANSAC per pair, and each row identical to a run of that top-k alone."""
     calls = _count_ransacs(monkeypatch)
     # without the guard's estimate (tested below), so that every distinct set needs a RANSAC
-    monkeypatch.setattr(evaluate.PairOutput, "from_npz", _without_estimate(evaluate.PairOutput.from_npz))
+    monkeypatch.setattr(PairOutput, "from_npz", _without_estimate(PairOutput.from_npz))
     res = _run(setup, tmp_path / "both", num_corr=[400, 800], max_pairs=3)
     n = res["n_pairs_all"]
     assert len(calls) == n and all(c < 400 for c in calls)
@@ -86,19 +88,19 @@ def test_guard_estimate_is_reused_only_on_the_same_input(setup, tmp_path, monkey
     n = res["n_pairs_all"]
     assert calls == [5] * n                     # top-400 (every match) reused the guard's RANSAC
     calls.clear()
-    monkeypatch.setattr(evaluate.PairOutput, "from_npz", _without_estimate(evaluate.PairOutput.from_npz))
+    monkeypatch.setattr(PairOutput, "from_npz", _without_estimate(PairOutput.from_npz))
     _run(setup, tmp_path / "own", num_corr=[5, 400], max_pairs=3)
     assert len(calls) == 2 * n
     assert _rows(tmp_path / "reuse") == _rows(tmp_path / "own")
     # the reuse test itself: the same matches in the same order, the same seed and device type
     monkeypatch.undo()
-    pair, _ = evaluate.PairOutput.from_npz(next((tmp_path / "reuse" / "cache").rglob("*.npz")))
+    pair, _ = PairOutput.from_npz(next((tmp_path / "reuse" / "cache").rglob("*.npz")))
     est = pair.estimate
-    corr = evaluate.match(pair, setup[2].matching)
+    corr = match(pair, setup[2].matching)
     assert est is not None and est.reusable_for(corr, est.seed, "cpu")
     assert not est.reusable_for(corr, est.seed + 1, "cpu")
     assert not est.reusable_for(corr.top(len(corr) - 1), est.seed, "cpu")
-    swapped = evaluate.match(pair, setup[2].matching)
+    swapped = match(pair, setup[2].matching)
     swapped.src_idx = swapped.src_idx[::-1].copy()
     assert not est.reusable_for(swapped, est.seed, "cpu")
     est.device_type = "cuda"
@@ -156,7 +158,7 @@ def test_fragment_cache_gives_the_uncached_results(setup, tmp_path, monkeypatch)
     """The benchmark with the LRU on (one worker, so the hits happen in a spawned process too) and
     off: the same cache files array for array and the same rows; on, each fragment loads once."""
     loads = []
-    real = evaluate.FragmentCache.voxelized
+    real = FragmentCache.voxelized
 
     def counting(self, path, voxel_size, loader=None):
         before = self.lru.misses
@@ -164,12 +166,12 @@ def test_fragment_cache_gives_the_uncached_results(setup, tmp_path, monkeypatch)
         loads.append(self.lru.misses > before or self.lru.max_bytes == 0)
         return out
 
-    monkeypatch.setattr(evaluate.FragmentCache, "voxelized", counting)
+    monkeypatch.setattr(FragmentCache, "voxelized", counting)
     on = _run(setup, tmp_path / "on", max_pairs=4, num_workers=0)
     n_loads_on = sum(loads)
     loads.clear()
     off = _run(setup, tmp_path / "off", max_pairs=4, num_workers=0, fragment_cache_mb=0)
-    records = evaluate.benchmark_records(SPLIT, setup[0])[:4]
+    records = benchmark_records(SPLIT, setup[0])[:4]
     fragments = {(r.scene, k) for r in records for k in (r.i, r.j)}
     assert n_loads_on == len(fragments) < 2 * len(records) == sum(loads)
     assert on["per_num_corr"] == off["per_num_corr"]
@@ -190,11 +192,11 @@ def test_adaptive_ransac_identity(setup, tmp_path):
     """Confidence 1 leaves the identities as they were (caches from before the key stay valid);
     an adaptive run is another identity, and its rows still register the tiny pairs."""
     root, ckpt, cfg = setup
-    ident = evaluate.cache_identity("x", cfg)
+    ident = cache_identity("x", cfg)
     assert "ransac_confidence" not in ident["pre_alignment"]
     adaptive = dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, ransac_confidence=0.99))
-    assert evaluate.cache_identity("x", adaptive)["pre_alignment"]["ransac_confidence"] == 0.99
-    assert evaluate.run_identity("rgm", adaptive, "x") != evaluate.run_identity("rgm", cfg, "x")
+    assert cache_identity("x", adaptive)["pre_alignment"]["ransac_confidence"] == 0.99
+    assert run_identity("rgm", adaptive, "x") != run_identity("rgm", cfg, "x")
     res = _run(setup, tmp_path, cfg=adaptive, max_pairs=2)
     assert res["ransac"]["confidence"] == 0.99
 
@@ -228,9 +230,9 @@ def test_second_pass_reuses_tgt_superpoints_bit_for_bit(setup, monkeypatch):
     from rgm_scene.checkpoint import load_model
 
     root, ckpt, _ = setup
-    model, cfg, dev = load_model(ckpt, "cpu")
-    rec = evaluate.benchmark_records(SPLIT, root)[0]
-    src, tgt = (voxelize(load_fragment(evaluate.fragment_path(root, rec.scene, k)), cfg.data.voxel_size)
+    model, cfg, dev, _ = load_model(ckpt, "cpu")
+    rec = benchmark_records(SPLIT, root)[0]
+    src, tgt = (voxelize(load_fragment(fragment_path(root, rec.scene, k)), cfg.data.voxel_size)
                 for k in (rec.j, rec.i))
     src_only = []
     real = pipeline.network_pass

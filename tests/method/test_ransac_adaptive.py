@@ -101,5 +101,5 @@ def test_legacy_checkpoint_loads_with_fixed_iterations():
     from rgm_scene.checkpoint import load_model
 
     path = Path(__file__).resolve().parents[1] / "data" / "legacy_synthmatch_v1.pt"
-    _, cfg, _ = load_model(path, "cpu")
+    _, cfg, _, _ = load_model(path, "cpu")
     assert cfg.matching.ransac_confidence == 1.0

@@ -213,6 +213,17 @@ def estimate(corr: Correspondences, cfg: MatchingConfig, seed: int,
                   seed=seed, backend=cfg.ransac_backend, device=device, torch_confidence=cfg.ransac_confidence)
 
 
+def final_estimate(pair: PairOutput, corr: Correspondences, cfg: MatchingConfig, seed: int, device=None,
+                   estimator: Optional[str] = None) -> Optional[np.ndarray]:
+    """The final stage's transform from ``corr`` (chosen from ``pair``'s matrix), as :func:`estimate`
+    makes it; the kept pass's guard already ran RANSAC (pair.estimate), and its result stands for
+    the final estimate when that is RANSAC on the same input (PassEstimate.reusable_for)."""
+    estimator = cfg.estimator if estimator is None else estimator
+    if estimator == "ransac" and pair.estimate is not None and pair.estimate.reusable_for(corr, seed, device):
+        return pair.estimate.transform
+    return estimate(corr, cfg, seed, device=device, estimator=estimator)
+
+
 @torch.no_grad()
 def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, batch=None,
                  tgt_side=None) -> PairOutput:
@@ -326,12 +337,7 @@ def register(model, src_full: np.ndarray, tgt_full: np.ndarray, cfg: Config, dev
     num_corr = max(cfg.matching.num_corr) if num_corr is None else int(num_corr)
     pair = infer(model, src, tgt, cfg, device, seed=seed)
     corr = match(pair, cfg.matching, tau=tau, top_k=num_corr)
-    # the kept pass's guard ran RANSAC: its result stands for the final estimate only when that is
-    # RANSAC on the same input
-    if estimator == "ransac" and pair.estimate is not None and pair.estimate.reusable_for(corr, seed, device):
-        T_ransac = pair.estimate.transform
-    else:
-        T_ransac = estimate(corr, cfg.matching, seed, device=device, estimator=estimator)
+    T_ransac = final_estimate(pair, corr, cfg.matching, seed, device, estimator)
     T = refine_transform(refine, src, tgt, T_ransac, cfg.matching, cfg.data.voxel_size)
     # Both map src - c_src onto tgt - c_tgt: back to the input frames.
     T_ransac, T = (None if X is None else _translation(c_tgt) @ X @ _translation(-c_src) for X in (T_ransac, T))

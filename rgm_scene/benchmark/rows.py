@@ -16,7 +16,7 @@ from rgm_scene.benchmark.context import BenchmarkRun, pair_seed, progress_bar, r
 from rgm_scene.confidence import evidence
 from rgm_scene.data.threedmatch import PairRecord
 from rgm_scene.geometry import voxelize
-from rgm_scene.pipeline import PairOutput, estimate, match
+from rgm_scene.pipeline import PairOutput, final_estimate, match
 from rgm_scene.refine import refine_transform
 from rgm_scene.report import PairRow, RowKey, score_pair
 
@@ -51,11 +51,7 @@ def register_from_cache(run: BenchmarkRun, tau: float, num_corr: Sequence[int],
                 corr = ranked.top(k)
                 if len(corr) not in by_count:
                     t1 = time.perf_counter()
-                    if run.estimator == "ransac" and pair.estimate is not None \
-                            and pair.estimate.reusable_for(corr, pair_seed(rec), device):
-                        T = pair.estimate.transform   # the kept pass's guard ran this RANSAC on this input
-                    else:
-                        T = estimate(corr, m, pair_seed(rec), device=device, estimator=run.estimator)
+                    T = final_estimate(pair, corr, m, pair_seed(rec), device, run.estimator)
                     t2 = time.perf_counter()
                     if run.refine != "none":
                         T = refine_transform(run.refine, *clouds, T, m, run.cfg.data.voxel_size)

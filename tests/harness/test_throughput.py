@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from rgm_scene import pipeline
 from rgm_scene.benchmark import benchmark_records, rows as bench_rows
 from rgm_scene.benchmark.run import cache_identity, run_identity
 from rgm_scene.data.threedmatch import fragment_path, load_fragment
@@ -38,15 +39,21 @@ def _rows(out):
 
 
 def _count_ransacs(monkeypatch) -> list:
-    """The correspondence counts of the benchmark's stage-2 RANSAC calls, in order."""
+    """The correspondence counts of the benchmark's stage-2 RANSAC calls, in order: pipeline.estimate
+    counted while stage 2 (register_from_cache) runs, so the test-time guard's calls are not."""
     calls = []
-    real = bench_rows.estimate
+    real, stage_2 = pipeline.estimate, bench_rows.register_from_cache
 
     def counting(corr, *a, **k):
         calls.append(len(corr))
         return real(corr, *a, **k)
 
-    monkeypatch.setattr(bench_rows, "estimate", counting)
+    def counted_stage_2(*a, **k):
+        with monkeypatch.context() as m:
+            m.setattr(pipeline, "estimate", counting)
+            return stage_2(*a, **k)
+
+    monkeypatch.setattr(bench_rows, "register_from_cache", counted_stage_2)
     return calls
 
 
@@ -226,7 +233,6 @@ def test_perf_real_pair_script_on_generated_stand_ins(setup, tmp_path, capsys):
 def test_second_pass_reuses_tgt_superpoints_bit_for_bit(setup, monkeypatch):
     """Pass 2 sends only the moved src through the backbone and takes pass 1's tgt superpoints:
     the kept pass's matrix, nodes and estimate equal those of running the whole stacked pair again."""
-    from rgm_scene import pipeline
     from rgm_scene.checkpoint import load_model
 
     root, ckpt, _ = setup

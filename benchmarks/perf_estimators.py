@@ -1,7 +1,7 @@
 """SC2-PCR vs RANSAC (our torch backend) on the same synthetic correspondences: seconds and success.
 
 Cells: K correspondences (default 1000) x inlier ratios (default 2, 5, 10, 30 %), problems from
-benchmarks/perf_ransac.make_problem (uniform points in a 3 m box, random rigid motion, 5 mm
+rgm_scene.synthetic.correspondence_problem (uniform points in a 3 m box, random rigid motion, 5 mm
 noise, outliers uniform in the target's box). Per cell: SC2 (rgm_scene.sc2, the paper's settings),
 RANSAC at the project's 50k hypotheses, and RANSAC at SC2's time budget (as many hypotheses as
 RANSAC scores in SC2's mean time, from its measured rate). Success: rotation error < 2 deg and
@@ -10,7 +10,7 @@ both alike; the 50 ms target is for 1000 correspondences on 2 threads. SC2's tim
 units of one float32 (K, K) @ (K, K) product timed in the same run (SC2 costs about 0.8 of them in
 flops), so a figure from a loaded machine can be carried to another.
 
-    OMP_NUM_THREADS=2 python benchmarks/perf_estimators.py [--threads 2] [--problems 3] [--json PATH]
+    OMP_NUM_THREADS=2 python -m benchmarks.perf_estimators [--threads 2] [--problems 3] [--json PATH]
 """
 import argparse
 import json
@@ -20,9 +20,9 @@ import time
 import numpy as np
 import torch
 
-from perf_ransac import errors, make_problem   # the script folder is on sys.path
 from rgm_scene.estimators import ransac
 from rgm_scene.sc2 import sc2
+from rgm_scene.synthetic import correspondence_problem, transform_errors
 
 TARGET_S = 0.050
 
@@ -34,7 +34,7 @@ def _cell(run, problems):
         t0 = time.perf_counter()
         T_est = run(X, Y, p)
         times.append(time.perf_counter() - t0)
-        rre, rte = errors(T_est, T)
+        rre, rte = transform_errors(T_est, T)
         ok += (rre < 2.0) and (rte < 0.05)
     return float(np.mean(times)), 100.0 * ok / len(problems)
 
@@ -51,7 +51,7 @@ def main():
     if args.problems < 1 or args.threads < 1:
         raise ValueError("--problems and --threads must be >= 1")
     torch.set_num_threads(args.threads)
-    X, Y, _ = make_problem(args.size, 0.5, 0)
+    X, Y, _ = correspondence_problem(args.size, 0.5, 0)
     sc2(X, Y)                                   # warm-up: one-time allocations
     ransac(X, Y, max_iteration=2000)
 
@@ -64,7 +64,7 @@ def main():
     print(f"{'K':>5} {'inl%':>5} | {'sc2 s':>7} {'succ%':>6} | {'ransac s':>8} {'succ%':>6} | "
           f"{'ransac@sc2 hyp':>14} {'succ%':>6} | {'time ratio':>10} {'sc2/matmul':>10}")
     for ratio in args.inliers:
-        problems = [make_problem(args.size, 1.0 - ratio, seed=7_000 + 100 * int(round(ratio * 100)) + p)
+        problems = [correspondence_problem(args.size, 1.0 - ratio, seed=7_000 + 100 * int(round(ratio * 100)) + p)
                     for p in range(args.problems)]
         t_sc2, s_sc2 = _cell(lambda X, Y, p: sc2(X, Y), problems)
         t_r, s_r = _cell(lambda X, Y, p: ransac(X, Y, distance=0.05, max_iteration=args.max_iteration, seed=p),

@@ -5,7 +5,7 @@ points in a 3 m box, random rotation and translation, 5 mm noise, outliers unifo
 box). Success: rotation error < 2 deg and translation error < 5 cm. Both backends run in this
 process on the same problems; the speed-up is the ratio of their mean times per problem.
 
-    python benchmarks/perf_ransac.py [--problems N] [--open3d-problems M] [--json PATH]
+    python -m benchmarks.perf_ransac [--problems N] [--open3d-problems M] [--json PATH]
 """
 import argparse
 import json
@@ -14,38 +14,20 @@ import time
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
 
-from rgm_scene.geometry import rotation_error_deg
 from rgm_scene.estimators import ransac
-
-
-def make_problem(K, outlier_ratio, seed, noise=0.005, extent=1.5):
-    rng = np.random.default_rng(seed)
-    T = np.eye(4)
-    T[:3, :3] = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
-    T[:3, 3] = rng.uniform(-1.0, 1.0, 3)
-    X = rng.uniform(-extent, extent, (K, 3))
-    Y = X @ T[:3, :3].T + T[:3, 3] + rng.normal(0.0, noise, (K, 3))
-    n_out = int(round(outlier_ratio * K))
-    out = rng.permutation(K)[:n_out]
-    Y[out] = rng.uniform(-extent, extent, (n_out, 3)) @ T[:3, :3].T + T[:3, 3]
-    return X.astype(np.float32), Y.astype(np.float32), T
-
-
-def errors(T_est, T_gt):
-    return rotation_error_deg(T_est, T_gt), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
+from rgm_scene.synthetic import correspondence_problem, transform_errors
 
 
 def run_cell(backend, K, outlier_ratio, n_problems, max_iteration, device):
     times, ok, rre_list, rte_list = [], 0, [], []
     for p in range(n_problems):
-        X, Y, T = make_problem(K, outlier_ratio, seed=10_000 * K + 100 * int(outlier_ratio * 100) + p)
+        X, Y, T = correspondence_problem(K, outlier_ratio, seed=10_000 * K + 100 * int(outlier_ratio * 100) + p)
         t0 = time.perf_counter()
         T_est = ransac(X, Y, distance=0.05, max_iteration=max_iteration, seed=p, backend=backend,
                        confidence=1.0, device=device if backend == "torch" else None)
         times.append(time.perf_counter() - t0)
-        rre, rte = errors(T_est, T)
+        rre, rte = transform_errors(T_est, T)
         rre_list.append(rre)
         rte_list.append(rte)
         ok += (rre < 2.0) and (rte < 0.05)
@@ -71,7 +53,7 @@ def main():
         raise ValueError("--problems and --open3d-problems must be >= 1")
 
     # Warm-up so that one-time allocations are not charged to the first cell.
-    X, Y, _ = make_problem(500, 0.5, 0)
+    X, Y, _ = correspondence_problem(500, 0.5, 0)
     ransac(X, Y, max_iteration=2000, device=args.device)
 
     rows, summary = [], []

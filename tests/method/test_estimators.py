@@ -4,34 +4,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from rgm_scene.geometry import rotation_error_deg
 from rgm_scene.estimators import (_hypothesis_coeffs, _kabsch_samples, _residual_features,
                                   _sample_distinct, ransac, weighted_svd, weighted_svd_torch)
-
-
-def random_transform(rng):
-    T = np.eye(4)
-    T[:3, :3] = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
-    T[:3, 3] = rng.uniform(-1.0, 1.0, 3)
-    return T
-
-
-def make_problem(K, outlier_ratio, seed, noise=0.005, extent=1.5):
-    """K correspondences in a (2 extent)^3 m box: inliers = T x + N(0, noise^2), outliers = uniform
-    in the target's box. Returns src (K,3) float32, tgt (K,3) float32, T (4,4) float64."""
-    rng = np.random.default_rng(seed)
-    T = random_transform(rng)
-    X = rng.uniform(-extent, extent, (K, 3))
-    Y = X @ T[:3, :3].T + T[:3, 3] + rng.normal(0.0, noise, (K, 3))
-    n_out = int(round(outlier_ratio * K))
-    out = rng.permutation(K)[:n_out]
-    Y[out] = rng.uniform(-extent, extent, (n_out, 3)) @ T[:3, :3].T + T[:3, 3]
-    return X.astype(np.float32), Y.astype(np.float32), T
-
-
-def transform_errors(T_est, T_gt):
-    """Rotation error (degrees) and translation error (metres)."""
-    return rotation_error_deg(T_est, T_gt), np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3])
+from rgm_scene.synthetic import correspondence_problem, random_transform, transform_errors
 
 
 def apply(T, X):
@@ -184,7 +159,7 @@ def test_degenerate_samples_flagged_not_nan():
 @pytest.mark.parametrize("backend", ["torch", "open3d"])
 def test_ransac_recovers_transform_with_70_percent_outliers(backend):
     for seed in range(3):
-        X, Y, T = make_problem(500, 0.7, seed)
+        X, Y, T = correspondence_problem(500, 0.7, seed)
         T_est = ransac(X, Y, distance=0.05, max_iteration=3000, seed=seed, backend=backend)
         assert T_est.shape == (4, 4) and T_est.dtype == np.float64
         rre, rte = transform_errors(T_est, T)
@@ -192,7 +167,7 @@ def test_ransac_recovers_transform_with_70_percent_outliers(backend):
 
 
 def test_ransac_torch_is_repeatable_and_accepts_tensors():
-    X, Y, T = make_problem(300, 0.8, 11)
+    X, Y, T = correspondence_problem(300, 0.8, 11)
     a = ransac(X, Y, max_iteration=1500, seed=7)
     b = ransac(X, Y, max_iteration=1500, seed=7)
     np.testing.assert_array_equal(a, b)
@@ -205,7 +180,7 @@ def test_ransac_torch_is_repeatable_and_accepts_tensors():
 def test_ransac_torch_result_is_refitted_on_its_inliers():
     # The returned transform is the least-squares fit to its own inlier set (refinement converged),
     # not the noisy minimal-sample hypothesis.
-    X, Y, T = make_problem(400, 0.5, 12, noise=0.01)
+    X, Y, T = correspondence_problem(400, 0.5, 12, noise=0.01)
     T_est = ransac(X, Y, max_iteration=2000, seed=0)
     resid = np.linalg.norm(apply(T_est, X.astype(np.float64)) - Y, axis=1)
     inl = resid < 0.05
@@ -214,7 +189,7 @@ def test_ransac_torch_result_is_refitted_on_its_inliers():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_ransac_torch_cuda_matches_accuracy():
-    X, Y, T = make_problem(1000, 0.9, 3)
+    X, Y, T = correspondence_problem(1000, 0.9, 3)
     dev = torch.device("cuda")
     T_est = ransac(torch.from_numpy(X).to(dev), torch.from_numpy(Y).to(dev), max_iteration=20000)
     rre, rte = transform_errors(T_est, T)
@@ -225,7 +200,7 @@ def test_ransac_torch_cuda_matches_accuracy():
 def test_ransac_torch_draws_the_same_hypotheses_on_cuda():
     # the samples come from a CPU generator for every device: same seed, same winner; only the
     # float rounding of the scores and the refit differ
-    X, Y, _ = make_problem(800, 0.8, 4)
+    X, Y, _ = correspondence_problem(800, 0.8, 4)
     on_cpu = ransac(X, Y, max_iteration=5000, seed=3, device="cpu")
     np.testing.assert_allclose(ransac(X, Y, max_iteration=5000, seed=3, device="cuda"), on_cpu, atol=1e-6)
 
@@ -234,7 +209,7 @@ def test_estimate_scores_on_the_given_device(monkeypatch):
     from rgm_scene import pipeline
     from rgm_scene.config import MatchingConfig
 
-    X, Y, T = make_problem(100, 0.3, 5)
+    X, Y, T = correspondence_problem(100, 0.3, 5)
     corr = pipeline.Correspondences(X, Y, np.ones(100), np.arange(100), np.arange(100))
     cfg = MatchingConfig(ransac_max_iteration=500)
     default = pipeline.estimate(corr, cfg, seed=1)
@@ -254,7 +229,7 @@ def test_ransac_collinear_data_raises():
 
 
 def test_ransac_with_duplicate_points_is_finite():
-    X, Y, T = make_problem(200, 0.5, 13)
+    X, Y, T = correspondence_problem(200, 0.5, 13)
     X[:60], Y[:60] = X[0], Y[0]                 # many coincident correspondences
     T_est = ransac(X, Y, max_iteration=2000)
     assert np.isfinite(T_est).all()

@@ -9,7 +9,7 @@ import pytest
 from rgm_scene import estimators
 from rgm_scene.config import Config, ConfigError, MatchingConfig, from_dict
 from rgm_scene.estimators import FIRST_BATCH, adaptive_hypotheses, ransac
-from test_estimators import make_problem, transform_errors
+from rgm_scene.synthetic import correspondence_problem, transform_errors
 
 
 def test_bound_matches_hand_worked_values():
@@ -39,7 +39,7 @@ def scored(monkeypatch):
 
 
 def test_confidence_one_scores_every_hypothesis_in_todays_chunks(scored):
-    X, Y, _ = make_problem(400, 0.8, 21)
+    X, Y, _ = correspondence_problem(400, 0.8, 21)
     fixed = ransac(X, Y, max_iteration=5000, seed=3)
     chunks = list(scored)
     scored.clear()
@@ -52,7 +52,7 @@ def test_confidence_one_scores_every_hypothesis_in_todays_chunks(scored):
 
 def test_clean_data_stops_after_the_first_batch(scored):
     # 90% inliers: the bound at 0.999 is ln(0.001) / ln(1 - 0.9^3) ~ 5.3 hypotheses
-    X, Y, T = make_problem(300, 0.1, 22)
+    X, Y, T = correspondence_problem(300, 0.1, 22)
     adaptive = ransac(X, Y, max_iteration=50000, seed=5, torch_confidence=0.999)
     assert scored == [FIRST_BATCH]
     rre, rte = transform_errors(adaptive, T)
@@ -64,7 +64,7 @@ def test_clean_data_stops_after_the_first_batch(scored):
 def test_batches_double_and_stop_at_the_bound(scored):
     # 20% inliers: the bound at 0.999 is ln(0.001) / ln(1 - 0.2^3) ~ 860 at the true ratio (more
     # while the best count is below it): batches of 256, 512, 1024, then a stop well before 50k
-    X, Y, T = make_problem(500, 0.8, 23)
+    X, Y, T = correspondence_problem(500, 0.8, 23)
     T_est = ransac(X, Y, max_iteration=50000, seed=1, torch_confidence=0.999)
     assert len(scored) >= 3 and scored[0] == FIRST_BATCH
     assert all(b == 2 * a for a, b in zip(scored, scored[1:]))
@@ -79,7 +79,7 @@ def test_batches_double_and_stop_at_the_bound(scored):
 def test_hard_data_runs_to_the_cap_with_the_fixed_hypotheses(scored):
     # 5% inliers: the bound (~55k at 0.999) is above the 3000 cap, so every hypothesis is scored,
     # the same ones as the fixed run, which finds the same winner
-    X, Y, _ = make_problem(200, 0.95, 24)
+    X, Y, _ = correspondence_problem(200, 0.95, 24)
     adaptive = ransac(X, Y, max_iteration=3000, seed=2, torch_confidence=0.999)
     assert sum(scored) == 3000
     np.testing.assert_allclose(adaptive, ransac(X, Y, max_iteration=3000, seed=2), atol=1e-9)
@@ -92,7 +92,7 @@ def test_config_key_default_validation_and_old_configs():
     with pytest.raises(ConfigError, match="ransac_confidence"):
         Config(matching=MatchingConfig(ransac_confidence=1.5)).validate()
     with pytest.raises(ValueError, match="torch_confidence"):
-        ransac(*make_problem(10, 0.0, 1)[:2], torch_confidence=0.0)
+        ransac(*correspondence_problem(10, 0.0, 1)[:2], torch_confidence=0.0)
     # a stored config written before the key existed loads with the fixed run
     assert from_dict(Config, {"matching": {"ransac_max_iteration": 100}}).matching.ransac_confidence == 1.0
 

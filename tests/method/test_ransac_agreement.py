@@ -7,13 +7,13 @@ The rates of two independent RANSACs only agree to within a few points when both
 import pytest
 
 from rgm_scene.estimators import ransac
-from test_estimators import make_problem, transform_errors
+from rgm_scene.synthetic import correspondence_problem, transform_errors
 
 
 def success_rate(backend, K, outlier_ratio, n_problems, max_iteration, seed0):
     ok = 0
     for p in range(n_problems):
-        X, Y, T = make_problem(K, outlier_ratio, seed0 + p)
+        X, Y, T = correspondence_problem(K, outlier_ratio, seed0 + p)
         rre, rte = transform_errors(ransac(X, Y, distance=0.05, max_iteration=max_iteration, seed=p,
                                            backend=backend, confidence=1.0), T)
         ok += (rre < 2.0) and (rte < 0.05)

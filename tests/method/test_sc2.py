@@ -9,7 +9,8 @@ import torch
 from rgm_scene.estimators import ransac
 from rgm_scene.sc2 import (SC2Params, _compatibility, _local_maxima, _rank_desc, _sc2_row_sums, _sc2_rows, sc2,
                            sc2_pcr)
-from test_estimators import apply, make_problem, random_transform, transform_errors
+from rgm_scene.synthetic import correspondence_problem, random_transform, transform_errors
+from test_estimators import apply
 
 
 def _brute_sc2(X, Y, d_thr):
@@ -27,7 +28,7 @@ def _brute_sc2(X, Y, d_thr):
 
 
 def test_compatibility_and_second_order_match_brute_force_in_any_block_size():
-    X, Y, _ = make_problem(40, 0.5, seed=0, extent=0.4)
+    X, Y, _ = correspondence_problem(40, 0.5, seed=0, extent=0.4)
     C_ref, S_ref = _brute_sc2(X.astype(np.float64), Y.astype(np.float64), 0.1)
     assert 0 < C_ref.sum() < C_ref.size and S_ref.max() > 0     # neither all nor nothing compatible
     Xt, Yt = torch.from_numpy(X), torch.from_numpy(Y)
@@ -38,7 +39,7 @@ def test_compatibility_and_second_order_match_brute_force_in_any_block_size():
         np.testing.assert_array_equal(_sc2_rows(C, rows, block).numpy(), S_ref[rows.numpy()])
     for block in (7, 10, 13, 64, 1024):    # the row-sum blocks are at least 64 rows: K = 40 is one
         np.testing.assert_array_equal(_sc2_row_sums(C, block).numpy(), S_ref.sum(1))
-    X, Y, _ = make_problem(300, 0.5, seed=1, extent=0.6)
+    X, Y, _ = correspondence_problem(300, 0.5, seed=1, extent=0.6)
     C = _compatibility(torch.from_numpy(X), torch.from_numpy(Y), 0.1, 1024)
     full = _sc2_rows(C, torch.arange(300), 1024).sum(1)
     for block in (64, 75, 100, 1024):      # 5, 4, 3 and 4 (K / 4) row blocks
@@ -70,7 +71,7 @@ def test_planted_problem_solved_where_ransac_fails(inlier_ratio, seed):
     per draw). In SC2's wall time RANSAC scored 4.7k-6.5k hypotheses at one thread on the dev
     machine, and failed at 2 and 5 % inliers (benchmarks/perf_estimators.py measures that budget;
     a timed budget has no place in a test)."""
-    X, Y, T = make_problem(1000, 1.0 - inlier_ratio, seed)
+    X, Y, T = correspondence_problem(1000, 1.0 - inlier_ratio, seed)
     res = sc2_pcr(X, Y)
     rot, trans = transform_errors(res.transform, T)
     assert rot < 0.5 and trans < 0.01, (rot, trans)
@@ -97,7 +98,7 @@ def test_exact_on_noiseless_inliers_and_identical_for_the_same_input():
 
 
 def test_input_order_does_not_matter_beyond_ties():
-    X, Y, T = make_problem(500, 0.9, seed=4)
+    X, Y, T = correspondence_problem(500, 0.9, seed=4)
     perm = np.random.default_rng(0).permutation(500)
     a, b = sc2(X, Y), sc2(X[perm], Y[perm])
     assert max(transform_errors(a, T)[0], transform_errors(b, T)[0]) < 0.5

@@ -1,2 +1,2 @@
-"""Benchmark scripts (run them as files: ``python benchmarks/<name>.py``); a package only so that
-they share ``benchmarks._common``. Not installed with the project."""
+"""Benchmark scripts, run from the checkout as ``python -m benchmarks.<name>``; a package so that
+they share ``benchmarks._common`` and import each other. Not installed with the project."""

@@ -1,8 +1,8 @@
 """What the benchmark scripts share: their input data when the real 3DMatch pairs are absent (a
 clone without ../shared), timing a call, and writing their results.
 
-The scripts import it as ``benchmarks._common`` after putting the checkout on sys.path, so they
-run as ``python benchmarks/<name>.py`` from a clone without an install.
+The scripts import it as ``benchmarks._common``; run them from the checkout as
+``python -m benchmarks.<name>``.
 """
 from __future__ import annotations
 

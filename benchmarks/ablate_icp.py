@@ -4,8 +4,8 @@ cache: RGM's RANSAC estimates refined by each schedule, scored with the benchmar
 Schedules are given in input voxels (the checkpoint's data.voxel_size), so one command serves both
 configs. Choose on the val split (benchmarks/val_benchmark.py writes it as benchmark folders):
 
-    python benchmarks/val_benchmark.py --out out/val_bench
-    python benchmarks/ablate_icp.py --split Synth3DLoMatch --benchmark-root out/val_bench \\
+    python -m benchmarks.val_benchmark --out out/val_bench
+    python -m benchmarks.ablate_icp --split Synth3DLoMatch --benchmark-root out/val_bench \\
         --fragments-root data/synthmatch --out out/ablate_icp/val_Synth3DLoMatch
 """
 import argparse

@@ -15,8 +15,8 @@ when rgm_scene.paths.shared_3dmatch() is absent). The table shows the val figure
 training log first: settings are chosen on them, never on the test splits. --val-only trains and
 prints only those. Output: <out>/ablate_loss.json and <out>/ablate_loss.md.
 
-Example (SynthMatch): python benchmarks/ablate_loss.py --out out/ablate_loss --max-steps 2000
-ignore_radius on val: python benchmarks/ablate_loss.py --out out/ablate_ir --arms focal-ir0 focal-ir0.15 focal-ir0.3 --val-only
+Example (SynthMatch): python -m benchmarks.ablate_loss --out out/ablate_loss --max-steps 2000
+ignore_radius on val: python -m benchmarks.ablate_loss --out out/ablate_ir --arms focal-ir0 focal-ir0.15 focal-ir0.3 --val-only
 With 3DMatch: add --config configs/3dmatch.yaml --data-root /path/to/3dmatch --splits 3DMatch 3DLoMatch --bench-root ...
 """
 from __future__ import annotations
@@ -28,15 +28,14 @@ import sys
 from pathlib import Path
 from typing import Dict, List, Optional
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # real_pairs beside this script
 
-from rgm_scene.config import ConfigError, load_config, parse_overrides  # noqa: E402
-from rgm_scene.benchmark import BenchmarkRequest, run_benchmark  # noqa: E402
-from rgm_scene.logs import command_logging  # noqa: E402
-from rgm_scene.paths import shared_3dmatch  # noqa: E402
-from rgm_scene.protocol import RR_THRESHOLD, SPLITS  # noqa: E402
-from rgm_scene.report import interval_note, pct_ci, summarise  # noqa: E402
-from rgm_scene.train import train  # noqa: E402
+from rgm_scene.config import ConfigError, load_config, parse_overrides
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
+from rgm_scene.logs import command_logging
+from rgm_scene.paths import shared_3dmatch
+from rgm_scene.protocol import RR_THRESHOLD, SPLITS
+from rgm_scene.report import interval_note, pct_ci, summarise
+from rgm_scene.train import train
 
 ARMS: Dict[str, dict] = {
     "ce": {"loss": {"type": "ce", "alpha": 0.5, "gamma": 0.0}},
@@ -193,7 +192,7 @@ def run(a) -> int:
                                     f"(generate them with rgm-synthmatch --split test, or pass --bench-root)")
     pairs, real_skip = None, None
     if not a.val_only:
-        from real_pairs import load_real_pairs
+        from rgm_scene.real_pairs import load_real_pairs
         try:
             pairs = load_real_pairs(a.real_root)
         except FileNotFoundError as exc:
@@ -227,7 +226,7 @@ def run(a) -> int:
                 if pairs is None:
                     entry["real_pairs"] = {"skipped": real_skip}
                 else:
-                    from real_pairs import rgm_registerer, score_real_pairs
+                    from rgm_scene.real_pairs import rgm_registerer, score_real_pairs
                     rows = score_real_pairs(pairs, rgm_registerer(ckpt, cfg.train.device), "rgm", progress=False)
                     entry["real_pairs"] = real_pair_figures(rows)
             res["arms"][arm] = entry

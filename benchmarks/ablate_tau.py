@@ -3,7 +3,7 @@
 FMR, IR and RR (scene-averaged) carry their 95 % bootstrap interval over scenes (rgm_scene.report):
 the same scene resamples at every tau, so the intervals of two taus are comparable.
 
-Example: python benchmarks/ablate_tau.py --split Synth3DLoMatch --out out/ablate_tau
+Example: python -m benchmarks.ablate_tau --split Synth3DLoMatch --out out/ablate_tau
 On val: add --benchmark-root out/val_bench --fragments-root data/synthmatch (benchmarks/val_benchmark.py).
 """
 import argparse

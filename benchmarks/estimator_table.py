@@ -3,7 +3,7 @@
 pairs of the list, as SC2-PCR, PointDSC and MAC report 3DMatch / 3DLoMatch), FMR, IR and the
 estimator's seconds per pair (RANSAC or SC2; FPFH: features + estimator).
 
-    python benchmarks/estimator_table.py OUT [OUT ...] [--num-corr 1000] [--markdown]
+    python -m benchmarks.estimator_table OUT [OUT ...] [--num-corr 1000] [--markdown]
 """
 import argparse
 import sys

@@ -1,7 +1,7 @@
 """The GPU check, to run once when a GPU is lent: what the `--device cuda` path costs, in one run.
 
-    python benchmarks/perf_gpu.py --device cuda --json out/perf_gpu.json
-    python benchmarks/perf_gpu.py --device cpu --quick          # smoke run on a tiny pair, seconds
+    python -m benchmarks.perf_gpu --device cuda --json out/perf_gpu.json
+    python -m benchmarks.perf_gpu --device cpu --quick          # smoke run on a tiny pair, seconds
 
 It prints the device (torch.cuda.get_device_name on CUDA) and measures, CUDA synchronised:
  1. training: steps per second of configs/synthmatch.yaml and configs/3dmatch.yaml from a fresh
@@ -38,12 +38,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._common import real_or_generated_pair, room_corner_pair, timed, write_json  # noqa: E402
-from benchmarks.perf_neighbors_backends import DL0, LIMITS, RADIUS_RATIO, compare, pyramid_searches  # noqa: E402
-from rgm_scene.paths import CHECKOUT_DIR, shared_3dmatch  # noqa: E402
-from rgm_scene.runtime import flush_denormals, resolve_device  # noqa: E402
+from benchmarks._common import real_or_generated_pair, room_corner_pair, timed, write_json
+from benchmarks.perf_neighbors_backends import DL0, LIMITS, RADIUS_RATIO, compare, pyramid_searches
+from rgm_scene.paths import CHECKOUT_DIR, shared_3dmatch
+from rgm_scene.runtime import flush_denormals, resolve_device
 
 CONFIGS = CHECKOUT_DIR / "configs"
 QUICK_SAMPLES = 8   # room-corner samples per side for --quick: about 170 + 150 points, ~1 s per step

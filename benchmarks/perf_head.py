@@ -7,7 +7,7 @@ The head uses the paper's scene-level width (in_dim = hidden_dim = 528, 4 heads,
 with tau = 0.7, as at test time, and also on a peaked synthetic C~ where every row passes tau
 (the worst case for the Hungarian step). Timings are medians of --repeats runs after one warm-up.
 
-    python benchmarks/perf_head.py [--sizes 500 1000 2000] [--repeats 3] [--threads N] [--json PATH]
+    python -m benchmarks.perf_head [--sizes 500 1000 2000] [--repeats 3] [--threads N] [--json PATH]
 
 On a CPU shared with other jobs pass --threads 1: torch's intra-op threads then spin against the
 other load and logsumexp slows down up to 100x (measured: 11 vs 990 Sinkhorn it/s at n = 500).
@@ -16,21 +16,18 @@ from __future__ import annotations
 
 import argparse
 import platform
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._common import write_json  # noqa: E402
-from rgm_scene.config import HeadConfig  # noqa: E402
-from rgm_scene.matching import soft2hard  # noqa: E402
-from rgm_scene.model.graph_matching import append_slack, sinkhorn  # noqa: E402
-from rgm_scene.model.rgm import RGMHead  # noqa: E402
+from benchmarks._common import write_json
+from rgm_scene.config import HeadConfig
+from rgm_scene.matching import soft2hard
+from rgm_scene.model.graph_matching import append_slack, sinkhorn
+from rgm_scene.model.rgm import RGMHead
 
 
 def _median_time(fn, repeats: int) -> float:

@@ -15,7 +15,7 @@ run: --quick --repeats 1 --scale 0.005). Each timing is the median of >= 5 runs 
 (fewer with --quick); the Numba compile time is measured separately in a subprocess with an empty
 cache.
 
-    python benchmarks/perf_kpconv_ops.py [--quick] [--json out.json] [--data shared/data/3dmatch] [--scale 1]
+    python -m benchmarks.perf_kpconv_ops [--quick] [--json out.json] [--data shared/data/3dmatch] [--scale 1]
 """
 from __future__ import annotations
 
@@ -31,15 +31,14 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from benchmarks._common import (FULL_RES_SAMPLES, PAIR_SAMPLES, real_or_generated_pair,  # noqa: E402
+from benchmarks._common import (FULL_RES_SAMPLES, PAIR_SAMPLES, real_or_generated_pair,
                                room_corner_pair, write_json)
-from kpconv.grid import grid_subsample  # noqa: E402
-from kpconv.neighbors import radius_neighbors  # noqa: E402
-from kpconv.pyramid import build_pyramid  # noqa: E402
-from rgm_scene.paths import shared_3dmatch  # noqa: E402
+from kpconv.grid import grid_subsample
+from kpconv.neighbors import radius_neighbors
+from kpconv.pyramid import build_pyramid
+from rgm_scene.paths import shared_3dmatch
+
+REPO = Path(__file__).resolve().parents[1]
 
 DL0 = 0.025
 RADIUS_RATIO = 2.5

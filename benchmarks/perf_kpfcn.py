@@ -16,7 +16,7 @@ Input: a real 3DMatch pair from shared/data/3dmatch/pairs (src and tgt stacked a
 training; rgm_scene.paths.shared_3dmatch() finds the folder); without it, a generated room-corner
 pair of similar size (benchmarks/_common.py). The first line printed says which.
 
-    python benchmarks/perf_kpfcn.py [--threads 2] [--repeats 5] [--widths synthmatch 3dmatch]
+    python -m benchmarks.perf_kpfcn [--threads 2] [--repeats 5] [--widths synthmatch 3dmatch]
         [--variants original +share_influence +cpu_kernels +two_pass_norm all] [--passes fwd fwdbwd]
         [--clock wall|thread] [--deterministic] [--pair redkitchen_0_5_regtr] [--data DIR] [--json out.json]
 
@@ -31,23 +31,21 @@ import dataclasses
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from benchmarks._common import real_or_generated_pair, write_json
+from kpconv.config import KPFCNConfig
+from kpconv.fcn import KPFCN
+from kpconv.grid import grid_subsample
+from kpconv.pyramid import build_pyramid
+from rgm_scene.config import load_config
+from rgm_scene.paths import shared_3dmatch
 
-from benchmarks._common import real_or_generated_pair, write_json  # noqa: E402
-from kpconv.config import KPFCNConfig  # noqa: E402
-from kpconv.fcn import KPFCN  # noqa: E402
-from kpconv.grid import grid_subsample  # noqa: E402
-from kpconv.pyramid import build_pyramid  # noqa: E402
-from rgm_scene.config import load_config  # noqa: E402
-from rgm_scene.paths import shared_3dmatch  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 SWITCHES = ("share_influence", "cpu_kernels", "two_pass_norm")
 VARIANTS = ("original",) + tuple("+" + s for s in SWITCHES) + ("all",)

@@ -15,7 +15,7 @@ run; the warm-up absorbs pykeops' module load (its compile, once per K bucket, i
 cache is timed separately in a subprocess). Numba always runs on CPU; with --device cuda the
 keops and torch backends get CUDA tensors (timed with synchronisation).
 
-    python benchmarks/perf_neighbors_backends.py [--device cpu|cuda] [--repeats 3] [--json out.json]
+    python -m benchmarks.perf_neighbors_backends [--device cpu|cuda] [--repeats 3] [--json out.json]
         [--data shared/data/3dmatch] [--pair redkitchen_0_5_regtr] [--skip torch] [--no-compile-time]
 
 On a machine shared with other jobs, OpenMP's default busy waiting (torch and the KeOps CPU code
@@ -36,14 +36,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from kpconv.grid import grid_subsample
+from kpconv.neighbors import _radius_neighbors_torch, radius_neighbors
+from kpconv.neighbors_keops import keops_available, radius_neighbors_keops
+from benchmarks._common import timed
+from rgm_scene.paths import shared_3dmatch
 
-from kpconv.grid import grid_subsample  # noqa: E402
-from kpconv.neighbors import _radius_neighbors_torch, radius_neighbors  # noqa: E402
-from kpconv.neighbors_keops import keops_available, radius_neighbors_keops  # noqa: E402
-from benchmarks._common import timed  # noqa: E402
-from rgm_scene.paths import shared_3dmatch  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 DL0 = 0.025
 RADIUS_RATIO = 2.5
@@ -129,7 +128,6 @@ def runner(backend, q, s, ql, sl, r, limit, device):
 _COMPILE_SNIPPET = r"""
 import sys, time, numpy as np, pykeops
 pykeops.set_build_folder(sys.argv[1])
-sys.path.insert(0, sys.argv[2])
 from kpconv.neighbors_keops import radius_neighbors_keops
 rng = np.random.default_rng(0)
 p = rng.random((2000, 3)).astype(np.float32)
@@ -142,8 +140,10 @@ print(time.perf_counter() - t)
 def cold_compile_seconds():
     """Seconds of a first capped pykeops search into an empty build folder (subprocess)."""
     with tempfile.TemporaryDirectory() as tmp:
-        res = subprocess.run([sys.executable, "-c", _COMPILE_SNIPPET, tmp, str(REPO)], capture_output=True,
-                             text=True, timeout=900)
+        # the checkout on the child's path, where this script's kpconv comes from
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+        res = subprocess.run([sys.executable, "-c", _COMPILE_SNIPPET, tmp], capture_output=True,
+                             text=True, timeout=900, env=env)
     if res.returncode != 0:
         return None, res.stderr.strip().splitlines()[-1:] or ["failed"]
     return float(res.stdout.strip().splitlines()[-1]), None

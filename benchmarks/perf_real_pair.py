@@ -11,10 +11,10 @@ Data: the 7 real sample pairs of shared/data/3dmatch/pairs, or with --fragments-
 first --pairs pairs of <synth-root>/val.pkl. A missing set is replaced by the generated
 room-corner pair of benchmarks/_common.py, and the table says so.
 
-    python benchmarks/perf_real_pair.py
-    python benchmarks/perf_real_pair.py --fragments-root /work/realdata/test \\
+    python -m benchmarks.perf_real_pair
+    python -m benchmarks.perf_real_pair --fragments-root /work/realdata/test \\
         --benchmark-root ../shared/data/3dmatch/benchmarks --split 3DLoMatch --pairs 6 --stride 150
-    python benchmarks/perf_real_pair.py --ransac-confidence 0.999 --test-time-iterations 1
+    python -m benchmarks.perf_real_pair --ransac-confidence 0.999 --test-time-iterations 1
 """
 from __future__ import annotations
 
@@ -27,14 +27,13 @@ import time
 from pathlib import Path
 from typing import Callable, List, Tuple
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from benchmarks._common import room_corner_pair, write_json  # noqa: E402
-from rgm_scene.data.threedmatch import fragment_path, load_benchmark, load_fragment, load_pair_list  # noqa: E402
-from rgm_scene.geometry import voxelize  # noqa: E402
-from rgm_scene.paths import default_checkpoint, default_synth_root, shared_3dmatch  # noqa: E402
+from benchmarks._common import room_corner_pair, write_json
+from rgm_scene.data.threedmatch import fragment_path, load_benchmark, load_fragment, load_pair_list
+from rgm_scene.geometry import voxelize
+from rgm_scene.paths import default_checkpoint, default_synth_root, shared_3dmatch
 
 STAGES = ("data", "network", "prealign", "soft2hard", "ransac", "total", "fpfh")
 # process CPU seconds (this process; OMP_NUM_THREADS=1 makes them the work, whatever the load):
@@ -162,7 +161,7 @@ def main(argv=None) -> int:
             rows.append(dict(r, name=name))
         med = {k: statistics.median(r[k] for r in rows) for k in STAGES + CPU_STAGES if k in rows[0]}
         sets.append({"label": label, "pairs": rows, "median": med})
-    command = "python benchmarks/perf_real_pair.py " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
+    command = "python -m benchmarks.perf_real_pair " + " ".join(shlex.quote(x) for x in (argv or sys.argv[1:]))
     print()
     print(f"voxel {cfg.data.voxel_size} m, test_time_iterations {cfg.matching.test_time_iterations}, "
           f"ransac_confidence {cfg.matching.ransac_confidence}, max_iteration {cfg.matching.ransac_max_iteration}, "

@@ -2,7 +2,7 @@
 in one run: CPU seconds (time.process_time, one thread) of each added step, median of --repeats,
 and their sum as a fraction of one ``pipeline.register`` call on the same pair.
 
-    OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 python benchmarks/perf_reliability.py \
+    OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 python -m benchmarks.perf_reliability \
         --pair ../shared/data/3dmatch/pairs/redkitchen_0_5_regtr
 
 The added steps on the path of rgm-register: the robust spread of scan_warnings (percentiles; the
@@ -16,21 +16,19 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rgm_scene.checkpoint import load_model  # noqa: E402
-from rgm_scene.confidence import evidence  # noqa: E402
-from rgm_scene.outputs import OutputSet  # noqa: E402
-from rgm_scene.paths import default_checkpoint  # noqa: E402
-from rgm_scene.pipeline import register, superpoint_count  # noqa: E402
-from rgm_scene.runtime import denormals_kept, flush_denormals  # noqa: E402
+from rgm_scene.checkpoint import load_model
+from rgm_scene.confidence import evidence
+from rgm_scene.outputs import OutputSet
+from rgm_scene.paths import default_checkpoint
+from rgm_scene.pipeline import register, superpoint_count
+from rgm_scene.runtime import denormals_kept, flush_denormals
 
 
 def cpu(fn, repeats: int) -> float:

@@ -1,8 +1,8 @@
 """Training throughput and inference time, each optimisation switchable, measured side by side.
 
-    python benchmarks/perf_train.py                      # synthmatch.yaml: steps/s per variant
-    python benchmarks/perf_train.py --paper              # + configs/3dmatch.yaml on one pair
-    python benchmarks/perf_train.py --long 1500          # seconds per 300-step epoch over 1500 steps
+    python -m benchmarks.perf_train                      # synthmatch.yaml: steps/s per variant
+    python -m benchmarks.perf_train --paper              # + configs/3dmatch.yaml on one pair
+    python -m benchmarks.perf_train --long 1500          # seconds per 300-step epoch over 1500 steps
 
 Variants: "before" switches every optimisation off (Hungarian inlier ratio at every step, pyramids
 built in the training process, denormal floats kept, and the backbone's per-layer influence, torch
@@ -21,7 +21,6 @@ import copy
 import json
 import platform
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,13 +28,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._common import PAIR_SAMPLES, real_or_generated_pair, write_json  # noqa: E402
-from rgm_scene.checkpoint import load_checkpoint, load_model_weights  # noqa: E402
-from rgm_scene.config import load_config  # noqa: E402
-from rgm_scene.paths import CHECKOUT_DIR, default_checkpoint, default_synth_root, shared_3dmatch  # noqa: E402
-from rgm_scene.train import _datasets, epoch_indices, make_loader, start_state, train_step  # noqa: E402
+from benchmarks._common import PAIR_SAMPLES, real_or_generated_pair, write_json
+from rgm_scene.checkpoint import load_checkpoint, load_model_weights
+from rgm_scene.config import load_config
+from rgm_scene.paths import CHECKOUT_DIR, default_checkpoint, default_synth_root, shared_3dmatch
+from rgm_scene.train import _datasets, epoch_indices, make_loader, start_state, train_step
 
 CONFIGS = CHECKOUT_DIR / "configs"
 

@@ -3,11 +3,11 @@
 Reads the official test set in place from the public repositories' checkouts (nothing is copied):
 
     # Predator's layout: configs/benchmarks/<split>/<scene>/gt.*, data/indoor/test/<scene>/cloud_bin_k.pth
-    python benchmarks/real_3dmatch.py --predator OverlapPredator --out out/real
+    python -m benchmarks.real_3dmatch --predator OverlapPredator --out out/real
     # GeoTransformer's: data/3DMatch/metadata/benchmarks, data/3DMatch/data/test
-    python benchmarks/real_3dmatch.py --geotransformer GeoTransformer --out out/real
+    python -m benchmarks.real_3dmatch --geotransformer GeoTransformer --out out/real
     # or any two folders
-    python benchmarks/real_3dmatch.py --benchmark-root B --fragments-root F --out out/real
+    python -m benchmarks.real_3dmatch --benchmark-root B --fragments-root F --out out/real
 
 Before any work it checks the set is complete (8 scenes, 433 fragments, 1623 3DMatch and 1781
 3DLoMatch pairs, gt.info beside every gt.log) and stops with one line naming what is missing. Then
@@ -35,15 +35,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run as python benchmarks/real_3dmatch.py from a clone
-    sys.path.insert(0, str(REPO))
-
-from rgm_scene.config import Config  # noqa: E402
-from rgm_scene.data.gt_files import read_gt_log  # noqa: E402
-from rgm_scene.data.threedmatch import FRAGMENT_EXTENSIONS, list_scenes, load_benchmark  # noqa: E402
-from rgm_scene.paths import default_checkpoint  # noqa: E402
-from rgm_scene.report import _cm, _deg, _pct, interval_note, pct_ci  # noqa: E402
+from rgm_scene.config import Config
+from rgm_scene.data.gt_files import read_gt_log
+from rgm_scene.data.threedmatch import FRAGMENT_EXTENSIONS, list_scenes, load_benchmark
+from rgm_scene.paths import default_checkpoint
+from rgm_scene.report import _cm, _deg, _pct, interval_note, pct_ci
 
 SPLITS = ("3DMatch", "3DLoMatch")
 # scene: (fragments, 3DMatch pairs, 3DLoMatch pairs) of the official test set (gt.log files of
@@ -306,7 +302,7 @@ def main(argv=None) -> int:
     if a.max_pairs:
         which += f", then the first {a.max_pairs} pairs of each split"
     header = [f"# Real 3DMatch / 3DLoMatch benchmark ({which})", "",
-              f"`python benchmarks/real_3dmatch.py {shlex.join(argv if argv is not None else sys.argv[1:])}`, "
+              f"`python -m benchmarks.real_3dmatch {shlex.join(argv if argv is not None else sys.argv[1:])}`, "
               f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC", "",
               f"- lists: {bench}; fragments: {frags}",
               "- RR: official (gt.info RMSE <= 0.2 m, pairs with j - i > 1), scene- and pair-averaged; "

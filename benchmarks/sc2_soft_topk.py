@@ -2,7 +2,7 @@
 node may appear in several) against SC2-PCR on the hard matches (Soft2Hard at tau, top-k), on one
 split's inference cache; for the val folders of benchmarks/val_benchmark.py.
 
-    python benchmarks/sc2_soft_topk.py --split Synth3DLoMatch --data-root VAL_FOLDERS --out OUT
+    python -m benchmarks.sc2_soft_topk --split Synth3DLoMatch --data-root VAL_FOLDERS --out OUT
         [--num-corr 250 1000 2500]
 
 The hard arm is the benchmark's own rgm-sc2 rows (a BenchmarkRequest with ``estimator="sc2"``, which

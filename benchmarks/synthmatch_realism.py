@@ -1,7 +1,7 @@
 """How real does SynthMatch look? The SynthMatch test split next to the real 3DMatch fragment pairs.
 
 Usage:
-    python benchmarks/synthmatch_realism.py --root data/synthmatch --out out/realism \\
+    python -m benchmarks.synthmatch_realism --root data/synthmatch --out out/realism \\
         [--real ../shared/data/3dmatch] [--max-pairs N] [--seed 0]
 
 Side by side, on the Synth3DMatch / Synth3DLoMatch test pairs and the real pairs in
@@ -35,15 +35,14 @@ from pathlib import Path
 import numpy as np
 from rgm_scene.spatial import kdtree
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from rgm_scene.data.gt_files import read_gt_log, read_gt_overlap
+from rgm_scene.data.threedmatch import load_benchmark, load_fragment
+from rgm_scene.geometry import voxelize
+from rgm_scene.fpfh import register_fpfh
+from rgm_scene.metrics import inlier_ratio, official_rmse
+from rgm_scene.paths import default_synth_root, shared_3dmatch
 
-from rgm_scene.data.gt_files import read_gt_log, read_gt_overlap  # noqa: E402
-from rgm_scene.data.threedmatch import load_benchmark, load_fragment  # noqa: E402
-from rgm_scene.geometry import voxelize  # noqa: E402
-from rgm_scene.fpfh import register_fpfh  # noqa: E402
-from rgm_scene.metrics import inlier_ratio, official_rmse  # noqa: E402
-from rgm_scene.paths import default_synth_root, shared_3dmatch  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 RADIUS = 0.10             # neighbourhood of the local PCA
 NORMAL_RADIUS = 0.05      # as rgm_scene.fpfh estimates normals (2 x voxel)

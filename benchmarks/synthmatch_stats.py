@@ -1,6 +1,6 @@
 """SynthMatch next to the real 3DMatch: overlap histograms and per-fragment point counts.
 
-Usage: python benchmarks/synthmatch_stats.py --root data/synthmatch [--real ../shared/data/3dmatch]
+Usage: python -m benchmarks.synthmatch_stats --root data/synthmatch [--real ../shared/data/3dmatch]
 
 Overlaps: for each benchmark (Synth3DMatch vs 3DMatch, Synth3DLoMatch vs 3DLoMatch) the
 gt_overlap.log value of every gt.log pair, plus all pairs of gt_overlap.log. Point counts: every

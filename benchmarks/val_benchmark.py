@@ -1,7 +1,7 @@
 """Write the SynthMatch val split as benchmark folders, so settings are chosen with the benchmark's
 own protocol (official RR from gt.info, FMR, IR) on val rather than on the test splits.
 
-    python benchmarks/val_benchmark.py --data-root data/synthmatch --out out/val_bench
+    python -m benchmarks.val_benchmark --data-root data/synthmatch --out out/val_bench
     rgm-benchmark --split Synth3DLoMatch --benchmark-root out/val_bench \\
         --fragments-root data/synthmatch --method fpfh --out out/val/fpfh
 

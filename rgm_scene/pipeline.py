@@ -1,5 +1,5 @@
 """The per-pair RGM pipeline, the one copy used by the benchmark, validation, ``rgm-register`` and
-``benchmarks/real_pairs.py``:
+``rgm_scene.real_pairs``:
 
     infer (network, test-time iterations) -> PairOutput
     match (Soft2Hard, top-k)              -> Correspondences

@@ -1,17 +1,15 @@
-"""benchmarks/<name>.py imported as a module for the tests (the scripts are not a package). Beside
-tests/conftest.py, so every test folder imports it."""
+"""benchmarks/<name>.py imported as the module ``benchmarks.<name>`` for the tests (pytest.ini
+puts the checkout on sys.path, as ``python -m benchmarks.<name>`` does). Beside tests/conftest.py,
+so every test folder imports it."""
 import importlib.util
 import sys
-from pathlib import Path
-
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def load_script(name: str):
-    """A fresh import of benchmarks/<name>.py, registered in sys.modules (its dataclasses look their
-    module up there)."""
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    """A fresh module of ``benchmarks.<name>`` on each call (an earlier one, and what a test changed
+    in it, is left as it was), registered in sys.modules (its dataclasses look their module up there)."""
+    spec = importlib.util.find_spec(f"benchmarks.{name}")
     module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
+    sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module

@@ -78,10 +78,10 @@ def make_3dmatch_root(root, scene="scene-a", n_fragments=4, pairs=((0, 2), (0, 3
     ``pairs`` in every split, <root>/<scene>/cloud_bin_k.npy): every fragment a view of one room
     corner in its own random frame, gt.info built from the ground-truth correspondences in the
     source frame (RADIUS); returns {(i, j): T_gt (4, 4), fragment j -> i}."""
-    from benchmark_scripts import load_script  # by file: plain `pytest` has no checkout on sys.path
+    from benchmarks._common import room_corner_pair
 
     rng = np.random.default_rng(seed)
-    room, _ = load_script("_common").room_corner_pair(seed=0, samples=60)
+    room, _ = room_corner_pair(seed=0, samples=60)
     poses = []
     for k in range(n_fragments):
         pose = np.eye(4)  # fragment k -> room frame

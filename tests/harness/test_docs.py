@@ -1,7 +1,7 @@
 """The documentation holds together: every relative link in README.md, CHANGELOG.md and docs/
 resolves (file and #anchor), the README stays a front door, and every command it shows exists
-(`--help` exits 0, run in-process: console scripts through their entry point, `python -m` and
-`python benchmarks/*.py` through runpy)."""
+(`--help` exits 0, run in-process: console scripts through their entry point, `python -m` (the
+benchmark scripts too) and `python <file>.py` through runpy)."""
 import re
 import runpy
 import sys

@@ -1,8 +1,6 @@
 """Issue 13's usability items: the commands' logging (progress on stderr, results on stdout,
 --quiet), the progress bars, rgm-register --show, and the speed benchmarks without ../shared."""
 import logging
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -11,7 +9,6 @@ from harness_utils import tiny_config_file
 from rgm_scene.cli import benchmark_main, train_main
 from rgm_scene.logs import PACKAGES, command_logging, level_of
 
-REPO = Path(__file__).resolve().parents[2]
 SPLIT = "Synth3DMatch"
 
 
@@ -100,18 +97,15 @@ def test_training_and_validation_bars_follow_progress_and_the_terminal(setup, tm
 
 
 def test_real_pairs_bar_follows_progress(setup, shared_3dmatch, tmp_path, monkeypatch):
-    import importlib.util
+    from rgm_scene import real_pairs as scoring
 
     _, ckpt, _ = setup
-    spec = importlib.util.spec_from_file_location("real_pairs", REPO / "benchmarks" / "real_pairs.py")
-    real_pairs = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "real_pairs", real_pairs)   # its dataclasses look their module up there
-    spec.loader.exec_module(real_pairs)
+    real_pairs = load_script("real_pairs")
     # one real pair (the tiny checkpoint registers it in about a second)
     (tmp_path / "pairs").mkdir()
     (tmp_path / "pairs" / "redkitchen_0_5_regtr").symlink_to(shared_3dmatch / "pairs" / "redkitchen_0_5_regtr")
     (tmp_path / "benchmarks").symlink_to(shared_3dmatch / "benchmarks")
-    calls = _recording_tqdm(monkeypatch, real_pairs)
+    calls = _recording_tqdm(monkeypatch, scoring)   # the bar is the library's score_real_pairs
     argv = ["--root", str(tmp_path), "--method", "rgm", "--checkpoint", str(ckpt), "--device", "cpu"]
     for kwargs, extra in (({}, []), ({"progress": False}, []), ({}, ["--no-progress"])):
         assert real_pairs.main(argv + extra, **kwargs) == 0

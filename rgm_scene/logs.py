@@ -41,6 +41,12 @@ class _CommandFormatter(logging.Formatter):
         return f"{self.prog}: {record.levelname.lower()}: {text}"
 
 
+def bar_disable(progress: bool) -> Optional[bool]:
+    """tqdm's ``disable`` for the library's progress bars: off when asked, and also when stderr is
+    not a terminal (None), so a log file gets no bar lines."""
+    return None if progress else True
+
+
 def level_of(quiet: bool = False, verbose: bool = False) -> int:
     """The level of --quiet (warnings and errors only) / --verbose (debug too) / neither (INFO)."""
     if verbose:

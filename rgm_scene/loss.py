@@ -235,3 +235,20 @@ def feature_loss(src_feats: torch.Tensor, tgt_feats: torch.Tensor, corr, tempera
     to_tgt = x[corr[:, 0]] @ y.T / temperature
     to_src = y[corr[:, 1]] @ x.T / temperature
     return 0.5 * (F.cross_entropy(to_tgt, corr[:, 1]) + F.cross_entropy(to_src, corr[:, 0]))
+
+
+def batch_targets(out: dict, transforms, radius: float, ignore_radius: float = 0.0):
+    """Ground-truth matrices for a padded batch: (B, n+1, m+1) gt, its valid-entry mask (without
+    the unmatched pairs closer than ignore_radius metres), and the per-pair node matches
+    ((K_b, 2) int64 each). Slack sits last, as in the head's padded C~."""
+    gts, corrs, ignored = [], [], []
+    for b in range(len(out["src_nodes"])):
+        src = out["src_nodes"][b].detach().cpu().numpy()
+        tgt = out["tgt_nodes"][b].detach().cpu().numpy()
+        corr = gt_node_correspondences(src, tgt, transforms[b], radius)
+        gts.append(gt_assignment(corr, len(src), len(tgt)))
+        corrs.append(corr)
+        ignored.append(gt_ignored_pairs(src, tgt, transforms[b], ignore_radius, corr))
+    gt, valid = pad_assignments(gts, out["mask_src"].shape[1], out["mask_tgt"].shape[1], ignored)
+    device = out["C"].device
+    return gt.to(device), valid.to(device), corrs

@@ -20,6 +20,7 @@ from tqdm import tqdm
 from rgm_scene.config import default_icp_distances
 from rgm_scene.data.threedmatch import PairRecord, load_benchmark
 from rgm_scene.fpfh import register_fpfh
+from rgm_scene.logs import bar_disable
 from rgm_scene.metrics import correspondence_rmse, inlier_ratio
 from rgm_scene.refine import refine_icp
 from rgm_scene.report import PairRow, score_pair
@@ -108,7 +109,7 @@ def score_real_pairs(pairs: Sequence[RealPair], register: Register, method: str,
     """One row per pair and seed, its scene the pair's name (the summary's "scenes" are pairs):
     official RR against gt.log / gt.info, IR in the files' frames, correspondence RMSE (metres)."""
     rows = []
-    for p in tqdm(pairs, desc="real pairs", disable=None if progress else True, leave=False):
+    for p in tqdm(pairs, desc="real pairs", disable=bar_disable(progress), leave=False):
         for seed in seeds:
             T, src_c, tgt_c, seconds, pass_kept = register(p.src, p.tgt, seed)
             corr_rmse = correspondence_rmse(p.src, p.tgt, np.eye(4) if T is None else T, p.T_gt, corr_radius)

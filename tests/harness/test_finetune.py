@@ -7,7 +7,8 @@ from scipy import stats
 from harness_utils import tiny_config_file
 from rgm_scene.config import ConfigError, load_config
 from rgm_scene.geometry import apply_transform, random_rotation, uniform_rotation
-from rgm_scene.train import rotated_val_set, start_state, train
+from rgm_scene.train import start_state, train
+from rgm_scene.validation import rotated_val_set
 
 
 def _angles(rotations):

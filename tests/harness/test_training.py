@@ -22,7 +22,8 @@ def tiny_root(tmp_path_factory):
 def _mean_loss(model, cfg):
     """Mean matching loss over every training pair (no augmentation), in eval mode."""
     from rgm_scene.network import collate_pairs
-    from rgm_scene.train import _datasets, batch_targets
+    from rgm_scene.loss import batch_targets
+    from rgm_scene.train import _datasets
     from rgm_scene.loss import matching_loss
 
     dataset, _ = _datasets(cfg)

@@ -68,25 +68,28 @@ def test_train_prints_the_checkpoint_and_logs_epochs(setup, tmp_path, capsys):
     assert "val_loss=" in epoch_line
 
 
-def _recording_tqdm(monkeypatch, module):
-    """Replace ``module.tqdm`` by a tqdm that records the keyword arguments of every bar."""
+def _recording_tqdm(monkeypatch, *modules):
+    """Replace each module's ``tqdm`` by a tqdm that records the keyword arguments of every bar
+    (one list for all of them, in the order the bars open)."""
     calls = []
-    real = module.tqdm
+    for module in modules:
+        real = module.tqdm
 
-    class Recorder(real):
-        def __init__(self, *args, **kwargs):
-            calls.append(kwargs)
-            super().__init__(*args, **kwargs)
-    monkeypatch.setattr(module, "tqdm", Recorder)
+        class Recorder(real):
+            def __init__(self, *args, **kwargs):
+                calls.append(kwargs)
+                super().__init__(*args, **kwargs)
+        monkeypatch.setattr(module, "tqdm", Recorder)
     return calls
 
 
 def test_training_and_validation_bars_follow_progress_and_the_terminal(setup, tmp_path, monkeypatch):
     from rgm_scene import train as tr
+    from rgm_scene import validation
     from rgm_scene.config import load_config
 
     root, _, _ = setup
-    calls = _recording_tqdm(monkeypatch, tr)
+    calls = _recording_tqdm(monkeypatch, tr, validation)
     cfg = load_config(tiny_config_file(tmp_path, root, train={"epochs": 1, "max_steps_per_epoch": 1}))
     tr.train(cfg, progress=True, log=lambda *_: None)
     # None: tqdm shows the bar only when stderr is a terminal (a log file gets no bar lines)

@@ -14,3 +14,9 @@ def tiny_setup(tmp_path_factory):
     cfg = load_config(tiny_config_file(tmp, root, train={"epochs": 1, "max_steps_per_epoch": 1}))
     train(cfg, progress=False, log=lambda *_: None)
     return root, tmp / "train" / "last.pt", cfg
+
+
+@pytest.fixture(scope="session")
+def setup(tiny_setup):
+    """tiny_setup under the name the benchmark tests use (a module may define its own ``setup``)."""
+    return tiny_setup

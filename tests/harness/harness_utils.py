@@ -15,6 +15,8 @@ from rgm_scene.synthmatch import SynthParams, generate_split
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 RADIUS = 0.05   # metres: ground-truth correspondence radius of make_3dmatch_root's gt.info
 TINY_PARAMS = dict(fragments_per_scene=5, frames_per_fragment=10, width=64, height=48)
+SPLIT = "Synth3DMatch"   # the split make_tiny_data writes and the benchmark tests run
+QUIET = dict(progress=False, log=lambda *_: None)   # a BenchmarkRequest without bars or log lines
 
 
 def pair_rows(out: Path) -> list:

@@ -14,11 +14,6 @@ from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
 SPLIT = "Synth3DMatch"
 
 
-@pytest.fixture(scope="module")
-def setup(tiny_setup):
-    return tiny_setup
-
-
 def _run(setup, out, **kw):
     root, ckpt, cfg = setup
     return run_benchmark(BenchmarkRequest(SPLIT, root, out, checkpoint=ckpt, cfg=cfg, progress=False,

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from harness_utils import pair_rows
+from harness_utils import QUIET, SPLIT, pair_rows
 from rgm_scene.cli import benchmark_main, register_main
 from rgm_scene.config import Config, ConfigError, from_dict, to_dict, upgrade_legacy
 from rgm_scene.data.threedmatch import load_benchmark
@@ -15,13 +15,6 @@ from rgm_scene.benchmark.run import cache_identity, run_identity
 from rgm_scene.pipeline import Correspondences, PairOutput, estimate, match
 from rgm_scene.sc2 import sc2
 
-SPLIT = "Synth3DMatch"
-QUIET = dict(progress=False, log=lambda *_: None)
-
-
-@pytest.fixture(scope="module")
-def setup(tiny_setup):
-    return tiny_setup
 
 
 def test_sc2_rows_share_the_cache_and_leave_ransac_outputs_alone(setup, tmp_path):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from harness_utils import pair_rows, tiny_config_file
+from harness_utils import QUIET, SPLIT, pair_rows, tiny_config_file
 from rgm_scene.cli import benchmark_main, register_main
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
 from rgm_scene.geometry import voxelize
@@ -14,13 +14,6 @@ from rgm_scene.benchmark import BenchmarkRequest, cache_path, run_benchmark
 from rgm_scene.pipeline import PairOutput
 from rgm_scene.refine import refine_icp
 
-SPLIT = "Synth3DMatch"
-QUIET = dict(progress=False, log=lambda *_: None)
-
-
-@pytest.fixture(scope="module")
-def setup(tiny_setup):
-    return tiny_setup
 
 
 def test_rgm_and_rgm_icp_rows_and_outputs_stay_apart(setup, tmp_path):

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from harness_utils import tiny_config_file
+from harness_utils import QUIET, SPLIT, tiny_config_file
 from rgm_scene.checkpoint import CheckpointError, load_checkpoint, load_model, save_checkpoint
 from rgm_scene.config import load_config
 from rgm_scene.data.gt_files import read_gt_log, write_gt_log
@@ -26,13 +26,6 @@ from rgm_scene.pipeline import PairOutput, register
 from rgm_scene.report import PairRow
 from rgm_scene.train import train
 
-SPLIT = "Synth3DMatch"
-QUIET = dict(progress=False, log=lambda *_: None)
-
-
-@pytest.fixture(scope="module")
-def setup(tiny_setup):
-    return tiny_setup
 
 
 def _bench(setup, out, cfg=None, **kw):

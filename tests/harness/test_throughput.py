@@ -17,11 +17,6 @@ from rgm_scene.fragment_cache import FragmentCache, LRUCache, file_digest
 SPLIT = "Synth3DMatch"
 
 
-@pytest.fixture(scope="module")
-def setup(tiny_setup):
-    return tiny_setup
-
-
 def _run(setup, out, cfg=None, **kw):
     root, ckpt, cfg0 = setup
     return run_benchmark(BenchmarkRequest(SPLIT, root, out, checkpoint=ckpt, cfg=cfg or cfg0, progress=False,

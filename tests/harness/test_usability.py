@@ -12,11 +12,6 @@ from rgm_scene.logs import PACKAGES, command_logging, level_of
 SPLIT = "Synth3DMatch"
 
 
-@pytest.fixture(scope="module")
-def setup(tiny_setup):
-    return tiny_setup
-
-
 def test_command_logging_format_levels_and_cleanup(capsys):
     before = {name: (logging.getLogger(name).level, list(logging.getLogger(name).handlers)) for name in PACKAGES}
     with command_logging("prog"):

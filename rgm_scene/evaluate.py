@@ -36,7 +36,7 @@ from rgm_scene.config import ESTIMATORS, Config, check_voxel_tie
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_benchmark, load_fragment
 from rgm_scene.geometry import apply_transform, voxelize
 from rgm_scene.outputs import output_lock
-from rgm_scene.fragment_cache import DEFAULT_MB, FragmentCache
+from rgm_scene.fragment_cache import DEFAULT_MB, FragmentCache, SuperpointCache
 from rgm_scene.pipeline import PairOutput, estimate, infer, match
 from rgm_scene.protocol import SPLITS, method_estimator, method_label, split_method
 from rgm_scene.refine import refine_transform
@@ -62,6 +62,7 @@ class BenchmarkStats:
     pairs_from_cache: int = 0
     pairs_registered: int = 0
     rows_from_jsonl: int = 0
+    backbone_from_cache: int = 0   # pass-1 clouds whose superpoints came from the fragment cache
 
 
 @dataclass
@@ -200,20 +201,28 @@ class InferenceItems:
         return len(self.records)
 
     def __getitem__(self, k: int) -> dict:
-        """{"index": k, "src", "tgt": (N, 3) float32 metres voxelised (src = fragment j), "batch":
-        their PairBatch on CPU, "t_data": seconds to load, voxelise and collate them}."""
+        """{"index": k, "src", "tgt": (N, 3) float32 metres voxelised (src = fragment j), "keys":
+        (src_key, tgt_key) their FragmentCache keys (None: not cached, the cache is off or the
+        target turned), "batch": their PairBatch on CPU, only with the cache off (with it on, the
+        network's process builds the pyramid of a fragment whose superpoints it has not cached),
+        "t_data": seconds to load, voxelise (and collate) them}."""
         from rgm_scene.network import collate_pairs  # the network imports the whole model stack
 
         rec = self.records[k]
         t0 = time.perf_counter()
-        if self.motions:   # --rotate turns the raw target before it is voxelised: no cache
-            src, tgt = (voxelize(p, self.cfg.data.voxel_size)
-                        for p in load_pair(self.fragments_root, rec, self.motions))
+        voxel = self.cfg.data.voxel_size
+        src_key, src = self.fragments.voxelized_with_key(fragment_path(self.fragments_root, rec.scene, rec.j), voxel)
+        motion = self.motions.get((rec.scene, rec.i, rec.j))
+        if motion is not None:   # --rotate turns the raw target before it is voxelised: no cache
+            tgt_key, tgt = None, voxelize(apply_transform(load_fragment(fragment_path(self.fragments_root, rec.scene, rec.i)),
+                                                         motion), voxel)
         else:
-            src, tgt = (self.fragments.voxelized(fragment_path(self.fragments_root, rec.scene, f),
-                                                 self.cfg.data.voxel_size) for f in (rec.j, rec.i))
-        batch = collate_pairs([{"src": src, "tgt": tgt}], self.cfg, "cpu")
-        return {"index": k, "src": src, "tgt": tgt, "batch": batch, "t_data": time.perf_counter() - t0}
+            tgt_key, tgt = self.fragments.voxelized_with_key(fragment_path(self.fragments_root, rec.scene, rec.i), voxel)
+        item = {"index": k, "src": src, "tgt": tgt, "keys": (src_key, tgt_key)}
+        if self.fragments.lru.max_bytes == 0:
+            item["batch"] = collate_pairs([{"src": src, "tgt": tgt}], self.cfg, "cpu")
+        item["t_data"] = time.perf_counter() - t0
+        return item
 
 
 def _as_is(item):
@@ -240,14 +249,19 @@ def run_inference(run: BenchmarkRun, model, device, rank: int = 0, world: int = 
     loader = DataLoader(InferenceItems(todo, run.fragments_root, run.cfg, run.motions, run.fragment_cache_mb),
                         batch_size=None, collate_fn=_as_is,
                         **runtime.loader_options(run.cfg.train.num_workers))
+    # a fragment's pass-1 superpoints, reused by its later pairs (fragment_cache; off with it)
+    superpoints = SuperpointCache(run.fragment_cache_mb) if run.fragment_cache_mb else None
     for item in _progress(loader, "inference", run):
         rec = todo[item["index"]]
-        pair = infer(model, item["src"], item["tgt"], run.cfg, device, seed=pair_seed(rec), batch=item["batch"])
+        pair = infer(model, item["src"], item["tgt"], run.cfg, device, seed=pair_seed(rec), batch=item.get("batch"),
+                     superpoints=superpoints, keys=item["keys"])
         pair.to_npz(cache_path(run.out_dir, rec), {
             "t_data": item["t_data"], "n_src_points": int(len(item["src"])), "n_tgt_points": int(len(item["tgt"])),
             "data_identity": stale[(rec.scene, rec.i, rec.j)]})
         run.stats.network_calls += pair.passes
         run.stats.pairs_inferred += 1
+    if superpoints is not None:
+        run.stats.backbone_from_cache += superpoints.lru.hits
 
 
 def _cached_data_identity(path: Path) -> Optional[str]:

@@ -7,10 +7,12 @@ cloud, so a changed file or another voxel size never hits, and holds at most ``m
 arrays, evicting the least recently used fragment first. Each process keeps its own (a loader
 worker gets a copy of the empty cache when it starts), so with W workers the bound is W x max_mb.
 
-What is not cached, and why: the KPConv pyramid and the backbone features of the first pass. The
-backbone is separable per cloud (per-element instance norm, per-element subsampling and neighbour
-search), but the stacked pair's pyramid and the network's forward take both clouds in one batch;
-caching them needs a per-cloud pyramid merge and a head-only forward (docs/throughput.md).
+The backbone's pass-1 output is cached too (:class:`SuperpointCache`, in the process that runs the
+network): the KPFCN is separable per cloud (per-element instance norm, per-element subsampling and
+neighbour search), so a fragment's superpoint features and nodes are the same in every pair it
+appears in, bit for bit (tests/harness/test_throughput.py), and pass 1 of a later pair needs only
+the head. Keyed by the same file digest and voxel size; one run has one model, so the key need not
+name it. The later test-time passes move src and always run its backbone.
 """
 from __future__ import annotations
 
@@ -24,9 +26,19 @@ import numpy as np
 DEFAULT_MB = 256   # per process; ~300 KB per 3DMatch fragment at 2.5 cm, ~100 KB at 5 cm
 
 
+def _nbytes(value) -> int:
+    """Bytes held by a numpy array, a torch tensor, or a tuple of them."""
+    if isinstance(value, tuple):
+        return sum(_nbytes(v) for v in value)
+    if isinstance(value, np.ndarray):
+        return value.nbytes
+    return value.element_size() * value.nelement()   # a torch tensor
+
+
 class LRUCache:
-    """At most ``max_bytes`` of numpy arrays, least recently used evicted first; 0 stores nothing.
-    An array larger than the whole bound is returned but not stored."""
+    """At most ``max_bytes`` of numpy arrays or torch tensors (or tuples of them), least recently
+    used evicted first; 0 stores nothing. A value larger than the whole bound is returned but not
+    stored."""
 
     def __init__(self, max_bytes: int):
         if isinstance(max_bytes, bool) or not isinstance(max_bytes, (int, np.integer)) or max_bytes < 0:
@@ -39,21 +51,24 @@ class LRUCache:
         return len(self._items)
 
     def get_or_make(self, key: Hashable, make: Callable[[], np.ndarray]) -> np.ndarray:
-        """The cached array of ``key``, else ``make()`` stored (read-only, so no caller can change
-        what a later hit returns)."""
+        """The cached value of ``key``, else ``make()`` stored (numpy arrays read-only, so no caller
+        can change what a later hit returns; tensors cannot be locked: callers must not write to
+        them, as the network's head does not)."""
         if key in self._items:
             self.hits += 1
             self._items.move_to_end(key)
             return self._items[key]
         self.misses += 1
         value = make()
-        if self.max_bytes and value.nbytes <= self.max_bytes:
-            value.setflags(write=False)
+        size = _nbytes(value)
+        if self.max_bytes and size <= self.max_bytes:
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
             self._items[key] = value
-            self.bytes += value.nbytes
+            self.bytes += size
             while self.bytes > self.max_bytes:
                 _, old = self._items.popitem(last=False)
-                self.bytes -= old.nbytes
+                self.bytes -= _nbytes(old)
         return value
 
 
@@ -79,11 +94,32 @@ class FragmentCache:
     def voxelized(self, path, voxel_size: float, loader: Optional[Callable] = None) -> np.ndarray:
         """The fragment at ``path`` loaded and voxelised at ``voxel_size`` metres: (N, 3) float32,
         read-only. ``loader``: path -> raw (M, 3) array (default threedmatch.load_fragment)."""
+        return self.voxelized_with_key(path, voxel_size, loader)[1]
+
+    def voxelized_with_key(self, path, voxel_size: float, loader: Optional[Callable] = None):
+        """(key, cloud): :meth:`voxelized`'s cloud and the key it is cached under, (file sha256,
+        voxel size), which also names the fragment's superpoints (:class:`SuperpointCache`); key
+        None when the cache is off (no hashing then)."""
         from rgm_scene.data.threedmatch import load_fragment
         from rgm_scene.geometry import voxelize
 
         load = load_fragment if loader is None else loader
-        if self.lru.max_bytes == 0:   # off: no hashing either
-            return voxelize(load(path), voxel_size)
+        if self.lru.max_bytes == 0:
+            return None, voxelize(load(path), voxel_size)
         key = (file_digest(path), float(voxel_size))
-        return self.lru.get_or_make(key, lambda: voxelize(load(Path(path)), voxel_size))
+        return key, self.lru.get_or_make(key, lambda: voxelize(load(Path(path)), voxel_size))
+
+
+class SuperpointCache:
+    """Pass 1's backbone output per fragment, at most ``max_mb`` MB (0: off): key -> (features
+    (n, V), nodes (n, 3)) tensors on the model's device. About 70 KB per real fragment with the
+    shipped checkpoint (~300 superpoints x (128 + 3) float32), 2.8 MB at the paper's 1.3k x 531."""
+
+    def __init__(self, max_mb: float = DEFAULT_MB):
+        self.lru = FragmentCache(max_mb).lru   # the same size check and message
+
+    def get_or_make(self, key, make: Callable):
+        """The cached superpoints of ``key``, else ``make()`` (stored unless key is None)."""
+        if key is None:
+            return make()
+        return self.lru.get_or_make(key, make)

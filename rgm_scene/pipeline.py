@@ -210,20 +210,31 @@ def estimate(corr: Correspondences, cfg: MatchingConfig, seed: int,
                   seed=seed, backend=cfg.ransac_backend, device=device, torch_confidence=cfg.ransac_confidence)
 
 
+def cloud_superpoints(model, points: np.ndarray, cfg: Config, device, build_on=None):
+    """The backbone on one voxelised cloud (N, 3) float32 metres alone: (features (n, V), nodes
+    (n, 3)) tensors on ``device``, its pyramid built on ``build_on`` (default ``device``)."""
+    from rgm_scene.network import cloud_pyramid  # the network imports the model stack
+
+    feats, nodes = model.superpoints(cloud_pyramid(points, cfg, device if build_on is None else build_on).to(device))
+    return feats[0], nodes[0]
+
+
 @torch.no_grad()
 def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, batch=None,
-                 tgt_side=None) -> PairOutput:
+                 tgt_side=None, src_side=None) -> PairOutput:
     """One forward pass on a voxelised pair, src (N, 3) and tgt (M, 3) float32 metres. ``batch``:
     their collated PairBatch when already built (by a loader worker); else it is built here, its
-    pyramid on ``device``. ``tgt_side``: an earlier pass's PairOutput.tgt_side for this tgt; then
-    only src goes through the backbone (the backbone treats each cloud alone, so the features are
-    the ones the stacked pair would give)."""
-    from rgm_scene.network import cloud_pyramid, collate_pairs  # the network imports the model stack
+    pyramid on ``device``. ``tgt_side`` / ``src_side``: that cloud's superpoints (features, nodes)
+    already computed (an earlier pass's PairOutput.tgt_side, or a fragment's cached pass-1 output);
+    then only the other cloud goes through the backbone, alone (the backbone treats each cloud
+    alone, so the features are the ones the stacked pair would give)."""
+    from rgm_scene.network import collate_pairs  # the network imports the model stack
 
     t0 = time.perf_counter()
-    if tgt_side is not None:
-        feats, nodes = model.superpoints(cloud_pyramid(src, cfg, device).to(device))
-        out = model.match(feats, [tgt_side[0]], nodes, [tgt_side[1]])
+    if tgt_side is not None or src_side is not None:
+        src_side = cloud_superpoints(model, src, cfg, device) if src_side is None else src_side
+        tgt_side = cloud_superpoints(model, tgt, cfg, device) if tgt_side is None else tgt_side
+        out = model.match([src_side[0]], [tgt_side[0]], [src_side[1]], [tgt_side[1]])
     else:
         if batch is None:
             batch = collate_pairs([{"src": src, "tgt": tgt}], cfg, device)
@@ -234,9 +245,17 @@ def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, b
     return pair
 
 
+def _pass1_sides(model, src, tgt, cfg: Config, device, superpoints, keys):
+    """Pass 1's (src_side, tgt_side) from the SuperpointCache ``superpoints`` under ``keys``
+    (src_key, tgt_key; None: computed, not stored), each missing one computed alone with its
+    pyramid built on CPU, as the benchmark's loader builds the stacked pair's."""
+    return tuple(superpoints.get_or_make(key, lambda x=x: cloud_superpoints(model, x, cfg, device, build_on="cpu"))
+                 for x, key in zip((src, tgt), keys))
+
+
 @torch.no_grad()
 def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: int = 0,
-          batch=None) -> PairOutput:
+          batch=None, superpoints=None, keys=(None, None)) -> PairOutput:
     """The network with up to ``cfg.matching.test_time_iterations`` guarded passes on a voxelised
     pair (src (N, 3), tgt (M, 3) float32 metres).
 
@@ -253,7 +272,9 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
 
     ``batch``: pass 1's PairBatch of (src, tgt) if it is already built (the benchmark's loader
     builds it beside the network); later passes always build theirs here, on ``device``, since
-    they depend on the estimate before them.
+    they depend on the estimate before them. ``superpoints``: a fragment_cache.SuperpointCache;
+    then pass 1 takes each cloud's backbone output from it under ``keys`` (src_key, tgt_key; None:
+    computed, not stored) instead of running the stacked batch: the same numbers, bit for bit.
 
     Returns the kept pass's PairOutput (its src nodes in the original frame, its T_init, pass_kept
     1-based, passes run). The benchmark caches exactly this and re-runs Soft2Hard / top-k / RANSAC
@@ -270,8 +291,14 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     for it in range(iters):
         # a later pass moves src only: tgt's superpoints are pass 1's
         more = {} if it == 0 or tgt_side is None else {"tgt_side": tgt_side}
+        t_sides = 0.0   # pass 1's cached or per-cloud backbone counts as network time
+        if it == 0 and superpoints is not None:
+            t0 = time.perf_counter()
+            more = dict(zip(("src_side", "tgt_side"), _pass1_sides(model, src, tgt, cfg, device, superpoints, keys)))
+            t_sides = time.perf_counter() - t0
         pair = network_pass(model, apply_transform(src, T_acc), tgt, cfg, device, batch=batch if it == 0 else None,
                             **more)
+        pair.t_network += t_sides
         tgt_side = pair.tgt_side
         t_net += pair.t_network
         pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_acc))

@@ -154,9 +154,11 @@ def test_fragment_cache_is_keyed_by_content_and_voxel(tmp_path):
 
 def test_fragment_cache_gives_the_uncached_results(setup, tmp_path, monkeypatch):
     """The benchmark with the LRU on (one worker, so the hits happen in a spawned process too) and
-    off: the same cache files array for array and the same rows; on, each fragment loads once."""
+    off: the same cache files array for array and the same rows; on, each fragment loads once and
+    a fragment's pass-1 superpoints are computed once (pass 1 then runs the head on cached
+    backbone output instead of the stacked pair: bit for bit the same matrices)."""
     loads = []
-    real = evaluate.FragmentCache.voxelized
+    real = evaluate.FragmentCache.voxelized_with_key
 
     def counting(self, path, voxel_size, loader=None):
         before = self.lru.misses
@@ -164,7 +166,7 @@ def test_fragment_cache_gives_the_uncached_results(setup, tmp_path, monkeypatch)
         loads.append(self.lru.misses > before or self.lru.max_bytes == 0)
         return out
 
-    monkeypatch.setattr(evaluate.FragmentCache, "voxelized", counting)
+    monkeypatch.setattr(evaluate.FragmentCache, "voxelized_with_key", counting)
     on = _run(setup, tmp_path / "on", max_pairs=4, num_workers=0)
     n_loads_on = sum(loads)
     loads.clear()
@@ -172,6 +174,9 @@ def test_fragment_cache_gives_the_uncached_results(setup, tmp_path, monkeypatch)
     records = evaluate.benchmark_records(SPLIT, setup[0])[:4]
     fragments = {(r.scene, k) for r in records for k in (r.i, r.j)}
     assert n_loads_on == len(fragments) < 2 * len(records) == sum(loads)
+    # each fragment through the backbone once for pass 1; the rest were hits
+    assert on["stats"]["backbone_from_cache"] == 2 * len(records) - len(fragments) > 0
+    assert off["stats"]["backbone_from_cache"] == 0
     assert on["per_num_corr"] == off["per_num_corr"]
     assert _rows(tmp_path / "on") == _rows(tmp_path / "off")
     for f in sorted((tmp_path / "on" / "cache").rglob("*.npz")):
@@ -181,7 +186,7 @@ def test_fragment_cache_gives_the_uncached_results(setup, tmp_path, monkeypatch)
                 assert a[key].tobytes() == b[key].tobytes(), (f, key)
     # in a spawned worker the same files come out (the LRU travels with the dataset)
     work = _run(setup, tmp_path / "worker", max_pairs=4, num_workers=1)
-    assert work["per_num_corr"] == on["per_num_corr"]
+    assert work["per_num_corr"] == on["per_num_corr"] and _rows(tmp_path / "worker") == _rows(tmp_path / "on")
     with pytest.raises(ValueError, match="MB"):
         _run(setup, tmp_path / "bad", fragment_cache_mb=-1)
 

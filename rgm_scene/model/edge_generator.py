@@ -22,7 +22,7 @@ class EdgeGenerator(nn.Module):
 
     def embed(self, fx: torch.Tensor, fy: torch.Tensor, mask_x: torch.Tensor, mask_y: torch.Tensor):
         """fx (B, n, d), fy (B, m, d), masks (B, n) / (B, m) bool (True = real) -> T_X, T_Y."""
-        pad_x, pad_y = ~mask_x, ~mask_y
+        pad_x, pad_y = _padding(mask_x), _padding(mask_y)
         ex = self.encoder(fx, src_key_padding_mask=pad_x)
         ey = self.encoder(fy, src_key_padding_mask=pad_y)
         tx = self.decoder(ex, ey, tgt_key_padding_mask=pad_x, memory_key_padding_mask=pad_y)
@@ -33,6 +33,16 @@ class EdgeGenerator(nn.Module):
         """-> soft adjacencies E_X (B, n, n), E_Y (B, m, m); rows sum to 1 over real nodes, 0 on padding."""
         tx, ty = self.embed(fx, fy, mask_x, mask_y)
         return soft_adjacency(tx, mask_x), soft_adjacency(ty, mask_y)
+
+
+def _padding(mask: torch.Tensor):
+    """The key-padding mask of ``mask`` (B, n) bool (True = real): None at inference when nothing is
+    padded (one pair, as the benchmark and rgm-register run), so that attention takes torch's fused
+    path: 2.9x faster head on CPU (0.28 -> 0.09 s on a real pair), the same values to float rounding
+    (C within 5e-7). Training keeps the mask (no fused path with gradients, so nothing to gain)."""
+    if not torch.is_grad_enabled() and bool(mask.all()):
+        return None
+    return ~mask
 
 
 def soft_adjacency(t: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -59,6 +59,30 @@ def test_padded_batch_equals_pairs_alone(slack):
             assert torch.all(C[n:X.shape[1]] == 0) and torch.all(C[:, m:Y.shape[1]] == 0)
 
 
+def test_unpadded_inference_skips_the_mask_with_the_same_result(monkeypatch):
+    """One pair at inference passes no key-padding mask (torch's fused attention path): the soft
+    matrices equal the masked path's to float rounding; with gradients the mask stays."""
+    from rgm_scene.model import edge_generator
+
+    g = torch.Generator().manual_seed(2)
+    head = _head()
+    fx, fy = torch.randn(1, 40, 16, generator=g), torch.randn(1, 33, 16, generator=g)
+    full = torch.ones(1, 40, dtype=torch.bool)
+    with torch.no_grad():
+        assert edge_generator._padding(full) is None
+        fused = head(fx, fy)["log_C"]
+        monkeypatch.setattr(edge_generator, "_padding", lambda mask: ~mask)
+        masked = head(fx, fy)["log_C"]
+    for a, b in zip(fused, masked):
+        assert torch.allclose(a.exp(), b.exp(), atol=1e-5)
+    monkeypatch.undo()
+    assert torch.equal(edge_generator._padding(full), ~full)            # gradients on: the mask is kept
+    with torch.no_grad():
+        part = full.clone()
+        part[0, -3:] = False
+        assert torch.equal(edge_generator._padding(part), ~part)        # padding present: the mask is kept
+
+
 def test_gradients_reach_weights_and_features():
     g = torch.Generator().manual_seed(2)
     head = _head()

@@ -224,12 +224,71 @@ def _det3(A: torch.Tensor) -> torch.Tensor:
             + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]))
 
 
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross products of (..., 3) batches, elementwise (torch.linalg.cross dispatches per call)."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=-1)
+
+
+def _unit(v: torch.Tensor):
+    """(v / |v|, |v|) for a (B, 3) batch (a zero vector stays zero)."""
+    n = v.norm(dim=-1, keepdim=True)
+    return v / n.clamp_min(torch.finfo(v.dtype).tiny), n[..., 0]
+
+
+def _triangle_frames(p: torch.Tensor):
+    """Right-handed frames of centred triangles p (B, 3, 3), rows the points: e1 along p1 - p0, u
+    the plane's normal, e2 = u x e1, each (B, 3); and the sine of the angle at p0 (B,)."""
+    d1, d2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    e1, l1 = _unit(d1)
+    u, area2 = _unit(_cross(d1, d2))
+    sine = area2 / (l1 * d2.norm(dim=-1)).clamp_min(torch.finfo(p.dtype).tiny)
+    return e1, _cross(u, e1), u, sine
+
+
+def _kabsch_triplets(xs: torch.Tensor, ys: torch.Tensor):
+    """Kabsch for 3-point samples in closed form, without an SVD: xs, ys (B, 3, 3) -> R (B, 3, 3),
+    t (B, 3), ok (B,).
+
+    Three centred points lie in a plane, so the cross-covariance has rank 2 and the optimal
+    rotation maps one triangle's plane onto the other's: in frames (e1, e2, normal) built from each
+    triangle's own points the problem is a 2D orthogonal Procrustes, solved by the rotation with
+    cos / sin proportional to the summed dot / cross products of the in-plane coordinates. A
+    reflection never fits better: both triangles are positively oriented in their own frames, so
+    the in-plane cross-covariance has a non-negative determinant (Cauchy-Binet: a sum of products
+    of same-signed minors). A mirrored triangle thus gets the plane flipped, as the SVD's
+    determinant fix gives. Same rotations as the SVD to float rounding (tests/method/
+    test_estimators.py), 2-2.5x faster RANSAC on CPU at 100-300 correspondences, where the batched
+    3x3 SVD was most of its time. ok is False for a degenerate sample (a triangle angle's sine
+    under 1e-4 in either cloud: collinear or coincident points).
+    """
+    mx, my = xs.mean(1), ys.mean(1)
+    a, b = xs - mx[:, None], ys - my[:, None]
+    e1, e2, u, sine_x = _triangle_frames(a)
+    f1, f2, v, sine_y = _triangle_frames(b)
+    px, py = (a * e1[:, None]).sum(-1), (a * e2[:, None]).sum(-1)      # (B, 3) in-plane coordinates
+    qx, qy = (b * f1[:, None]).sum(-1), (b * f2[:, None]).sum(-1)
+    c, s = (px * qx + py * qy).sum(1), (px * qy - py * qx).sum(1)
+    norm = torch.hypot(c, s).clamp_min(torch.finfo(a.dtype).tiny)
+    c, s = c / norm, s / norm
+    # R = [f1 f2 v] [[c, -s, 0], [s, c, 0], [0, 0, 1]] [e1 e2 u]^T
+    g1, g2 = c[:, None] * f1 + s[:, None] * f2, c[:, None] * f2 - s[:, None] * f1
+    R = g1[:, :, None] * e1[:, None, :] + g2[:, :, None] * e2[:, None, :] + v[:, :, None] * u[:, None, :]
+    t = my - (R * mx[:, None, :]).sum(-1)
+    ok = (sine_x > 1e-4) & (sine_y > 1e-4)
+    return R, t, ok & torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1)
+
+
 def _kabsch_samples(xs: torch.Tensor, ys: torch.Tensor):
     """Closed-form Kabsch for each minimal sample: xs, ys (B, n, 3) -> R (B, 3, 3), t (B, 3), ok (B,).
+    Three points (RANSAC's samples) go to :func:`_kabsch_triplets`; more by SVD.
 
     ok is False for degenerate samples (collinear or coincident points in either cloud: the
     cross-covariance then has rank < 2 and the rotation is not determined).
     """
+    if xs.shape[1] == 3:
+        return _kabsch_triplets(xs, ys)
     # Elementwise products instead of bmm/det: for 3x3 batches torch's batched matmul costs more
     # than the SVD itself on CPU.
     mx, my = xs.mean(1), ys.mean(1)

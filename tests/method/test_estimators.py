@@ -170,6 +170,42 @@ def test_expanded_residual_count_matches_direct():
     assert torch.equal(fast[~borderline], direct[~borderline])
 
 
+def _svd_kabsch(x, y):
+    """Reference Kabsch in float64 numpy (the textbook SVD with the determinant fix): R, t."""
+    mx, my = x.mean(0), y.mean(0)
+    U, _, Vt = np.linalg.svd((x - mx).T @ (y - my))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, my - R @ mx
+
+
+def test_triplet_kabsch_matches_the_svd():
+    """The closed-form 3-point solver against numpy's SVD Kabsch on 2000 samples: noisy true
+    motions, unrelated triangles and mirrored ones (the rotation must flip the plane over). The rotations agree wherever the optimum is unique (the cross-covariance's
+    second singular value clear of 0), and the solver's least-squares cost never exceeds the SVD's."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    B = 2000
+    xs = rng.normal(size=(B, 3, 3))
+    Rg = Rotation.random(B, random_state=4).as_matrix()
+    ys = np.einsum("bij,bkj->bki", Rg, xs) + rng.normal(scale=0.05, size=(B, 3, 3)) + rng.normal(size=(B, 1, 3))
+    ys[B // 3: 2 * B // 3] = rng.normal(size=(2 * B // 3 - B // 3, 3, 3))   # unrelated triangles
+    ys[2 * B // 3:] = ys[2 * B // 3:] * np.array([1.0, 1.0, -1.0])        # mirrored triangles
+    R, t, ok = _kabsch_samples(torch.tensor(xs, dtype=torch.float64), torch.tensor(ys, dtype=torch.float64))
+    assert bool(ok.all())
+    R, t = R.numpy(), t.numpy()
+    assert np.allclose(np.linalg.det(R), 1.0) and np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9)
+    for b in range(B):
+        R_ref, t_ref = _svd_kabsch(xs[b], ys[b])
+        cost = ((xs[b] @ R[b].T + t[b] - ys[b]) ** 2).sum()
+        cost_ref = ((xs[b] @ R_ref.T + t_ref - ys[b]) ** 2).sum()
+        assert cost <= cost_ref + 1e-9, b
+        s = np.linalg.svd((xs[b] - xs[b].mean(0)).T @ (ys[b] - ys[b].mean(0)), compute_uv=False)
+        if s[1] > 1e-3:
+            np.testing.assert_allclose(R[b], R_ref, atol=1e-6)
+
+
 def test_degenerate_samples_flagged_not_nan():
     xs = torch.tensor([[[0.0, 0, 0], [1, 1, 1], [2, 2, 2]],        # collinear
                        [[1.0, 2, 3], [1, 2, 3], [1, 2, 3]],        # coincident

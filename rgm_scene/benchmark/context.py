@@ -30,6 +30,7 @@ class BenchmarkStats:
     pairs_from_cache: int = 0
     pairs_registered: int = 0
     rows_from_jsonl: int = 0
+    backbone_from_cache: int = 0   # pass-1 clouds whose superpoints came from the fragment cache
 
 
 @dataclass

@@ -29,7 +29,7 @@ from os import PathLike
 from pathlib import Path
 from typing import Callable, Optional, Sequence, Union
 
-from rgm_scene import runtime
+from rgm_scene import confidence, runtime
 from rgm_scene.benchmark.context import BenchmarkRun, BenchmarkStats, benchmark_records
 from rgm_scene.benchmark.rows import fpfh_rows, rgm_rows
 from rgm_scene.config import ESTIMATORS, Config, check_tau, check_voxel_tie
@@ -81,7 +81,8 @@ def run_identity(method: str, cfg: Config, checkpoint_sha256: Optional[str], rot
     """Everything a row depends on besides its pair's data and its key (tau, top-k); the ICP
     settings only for a refined method and the SC2 settings only for an sc2 one, so changing them
     never redoes the paper's rows (whose identity is what it was before either existed); the
-    --rotate seed only for a rotated run (as in cache_identity)."""
+    --rotate seed only for a rotated run (as in cache_identity); the confidence rule
+    (rgm_scene.confidence.RULE) for every method."""
     base, refine = split_method(method)
     estimator = method_estimator(method)
     m = _matching_identity(cfg.matching)
@@ -100,6 +101,8 @@ def run_identity(method: str, cfg: Config, checkpoint_sha256: Optional[str], rot
         ident["estimator"] = {k: m[k] for k in ESTIMATOR_KEYS}
     if rotate is not None:
         ident["rotate"] = int(rotate)
+    # every row carries a confidence verdict drawn with this rule: a new rule recomputes the rows
+    ident["confidence_rule"] = dict(confidence.RULE)
     return ident
 
 

@@ -20,7 +20,7 @@ from rgm_scene.checkpoint import CheckpointError, load_checkpoint, load_model, s
 from rgm_scene.config import load_config
 from rgm_scene.data.gt_files import read_gt_log, write_gt_log
 from rgm_scene.data.threedmatch import load_fragment
-from rgm_scene.benchmark import BenchmarkRequest, run_benchmark
+from rgm_scene.benchmark import BenchmarkRequest, read_rows, run_benchmark
 from rgm_scene.outputs import output_lock
 from rgm_scene.pipeline import PairOutput, register
 from rgm_scene.report import PairRow
@@ -69,6 +69,24 @@ def test_ransac_change_recomputes_rows(setup, tmp_path):
     _bench(setup, tmp_path / "c")
     with pytest.raises(ValueError, match="pre_alignment"):
         _bench(setup, tmp_path / "c", _with_matching(cfg, ransac_distance=0.02))
+
+
+def test_confidence_rule_change_recomputes_rows(setup, tmp_path, monkeypatch):
+    """A row's verdict comes from confidence.RULE: rows written under another rule are stale."""
+    from rgm_scene import confidence
+
+    root, ckpt, cfg = setup
+    one_pass = _with_matching(cfg, test_time_iterations=1)
+    first = _bench(setup, tmp_path / "a", one_pass)
+    assert first["identity"]["confidence_rule"] == confidence.RULE
+    strict = {**confidence.RULE, "min_inlier_ratio": 1.01}        # no estimate passes it
+    monkeypatch.setattr(confidence, "RULE", strict)
+    again = _bench(setup, tmp_path / "a", one_pass)
+    n = first["n_pairs_all"] * len(cfg.matching.num_corr)
+    assert again["stats"]["rows_from_jsonl"] == 0 and again["stats"]["pairs_registered"] == n
+    assert again["stats"]["network_calls"] == 0              # the network's cache does not depend on it
+    rows = read_rows(tmp_path / "a" / "pairs.jsonl")
+    assert len(rows) == n and all(r.confidence == "low" for r in rows.values())
 
 
 def test_fpfh_rows_follow_their_settings(setup, tmp_path):

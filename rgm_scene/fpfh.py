@@ -23,6 +23,15 @@ def _features(points: np.ndarray, voxel_size: float):
     return pcd, fpfh
 
 
+def fpfh_features(points: np.ndarray, voxel_size: float):
+    """One cloud's FPFH input to :func:`register_fpfh`: (points (N', 3) float64, the cloud (N, 3)
+    metres voxelised at ``voxel_size``; features (N', 33) float64), normals within 2 voxels, FPFH
+    within 5 (at most 100 neighbours). A function of the cloud alone, so the benchmark caches it
+    per fragment."""
+    pcd, f = _features(points, voxel_size)
+    return np.asarray(pcd.points).copy(), np.asarray(f.data).T.copy()
+
+
 def feature_matches(f_src: np.ndarray, f_tgt: np.ndarray, mutual: bool = True) -> np.ndarray:
     """(K, 2) int indices (src, tgt) of nearest neighbours in feature space, sorted by src index.
 
@@ -45,7 +54,8 @@ def feature_matches(f_src: np.ndarray, f_tgt: np.ndarray, mutual: bool = True) -
 
 def register_fpfh(src, tgt, voxel_size: float = 0.025, seed: int = 0, max_iteration: int = 50000,
                   distance: Optional[float] = None, mutual_filter: bool = True,
-                  confidence: float = 0.999, estimator: str = "ransac", sc2_params=None) -> dict:
+                  confidence: float = 0.999, estimator: str = "ransac", sc2_params=None,
+                  features=None) -> dict:
     """Register src (N, 3) onto tgt (M, 3) (metres) with FPFH features and Open3D RANSAC (or, with
     ``estimator`` 'sc2', SC2-PCR on the same mutual matches: rgm_scene.sc2, ``sc2_params`` an
     SC2Params or None for its defaults; no random step, so ``seed`` is RANSAC's only).
@@ -59,6 +69,8 @@ def register_fpfh(src, tgt, voxel_size: float = 0.025, seed: int = 0, max_iterat
     Returns dict(transform (4, 4) float64 mapping src into tgt, src_corr (K, 3), tgt_corr (K, 3)
     float32: the mutual FPFH nearest-neighbour matches (for IR / FMR), src_down (N', 3), tgt_down
     (M', 3) float64: the voxelised clouds (what a refinement such as ICP runs on), seconds: wall time).
+    ``features``: (src, tgt) :func:`fpfh_features` of these clouds at this voxel, when already
+    computed (the benchmark's per-fragment cache); the same result as computing them here.
     """
     src = check_cloud(src, "src")
     tgt = check_cloud(tgt, "tgt")
@@ -73,19 +85,22 @@ def register_fpfh(src, tgt, voxel_size: float = 0.025, seed: int = 0, max_iterat
         raise ValueError(f"unknown estimator {estimator!r} (choose from ransac, sc2)")
     t0 = time.perf_counter()
     o3d.utility.random.seed(int(seed))
-    src_pcd, src_f = _features(src, voxel_size)
-    tgt_pcd, tgt_f = _features(tgt, voxel_size)
-    corr = feature_matches(np.asarray(src_f.data).T, np.asarray(tgt_f.data).T, mutual=mutual_filter)
+    (sp, src_f), (tp, tgt_f) = features if features is not None else (
+        fpfh_features(src, voxel_size), fpfh_features(tgt, voxel_size))
+    corr = feature_matches(src_f, tgt_f, mutual=mutual_filter)
     if len(corr) < 3:
         raise ValueError(f"only {len(corr)} feature matches: too few for RANSAC (need 3)")
-    sp, tp = np.asarray(src_pcd.points), np.asarray(tgt_pcd.points)
     if estimator == "sc2":
         from rgm_scene.sc2 import sc2
         T = sc2(sp[corr[:, 0]], tp[corr[:, 1]], sc2_params)
     else:
-        T = _ransac_matches(src_pcd, tgt_pcd, corr, dist, max_iteration, confidence)
+        T = _ransac_matches(_point_cloud(sp), _point_cloud(tp), corr, dist, max_iteration, confidence)
     return dict(transform=T, src_corr=sp[corr[:, 0]].astype(np.float32), tgt_corr=tp[corr[:, 1]].astype(np.float32),
                 src_down=sp.copy(), tgt_down=tp.copy(), seconds=time.perf_counter() - t0)
+
+
+def _point_cloud(points: np.ndarray):
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
 
 
 def _ransac_matches(src_pcd, tgt_pcd, corr, dist, max_iteration, confidence) -> np.ndarray:

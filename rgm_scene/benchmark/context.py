@@ -31,6 +31,7 @@ class BenchmarkStats:
     pairs_registered: int = 0
     rows_from_jsonl: int = 0
     backbone_from_cache: int = 0   # pass-1 clouds whose superpoints came from the fragment cache
+    fpfh_from_cache: int = 0       # clouds whose FPFH features came from the fragment cache
 
 
 @dataclass

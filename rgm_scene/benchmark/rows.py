@@ -14,8 +14,9 @@ from rgm_scene import runtime
 from rgm_scene.benchmark.cache import cache_path, run_inference, stale_records
 from rgm_scene.benchmark.context import BenchmarkRun, pair_seed, progress_bar, read_rows
 from rgm_scene.confidence import evidence
-from rgm_scene.data.threedmatch import PairRecord
-from rgm_scene.geometry import voxelize
+from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
+from rgm_scene.fragment_cache import LRUCache, file_digest
+from rgm_scene.geometry import apply_transform, voxelize
 from rgm_scene.pipeline import PairOutput, final_estimate, match
 from rgm_scene.refine import refine_transform
 from rgm_scene.report import PairRow, RowKey, score_pair
@@ -116,6 +117,9 @@ def fpfh_rows(run: BenchmarkRun) -> Dict[str, List[PairRow]]:
     done = read_rows(jsonl)
     voxel = run.cfg.data.voxel_size
     sc2_params = run.cfg.matching.sc2_params() if run.estimator == "sc2" else None
+    # a fragment's FPFH features (and voxelised points) once per run, keyed by its file's content
+    # and the voxel; a turned target (--rotate) is voxelised after the turn: never cached
+    features = LRUCache(int(run.fragment_cache_mb * 2 ** 20))
     with open(jsonl, "a") as fh:
         for rec in progress_bar(run.records, run.method, run):
             key = RowKey(rec.scene, rec.i, rec.j, run.method, None, "all")
@@ -125,11 +129,13 @@ def fpfh_rows(run: BenchmarkRun) -> Dict[str, List[PairRow]]:
                 run.stats.rows_from_jsonl += 1
                 continue
             t0 = time.perf_counter()
-            src, tgt = run.load_pair(rec)
+            feats = _fpfh_pair_features(run, rec, features, voxel)
             t_data = time.perf_counter() - t0
-            res = register_fpfh(src, tgt, voxel_size=voxel, seed=pair_seed(rec),
+            res = register_fpfh(feats[0][0], feats[1][0], voxel_size=voxel, seed=pair_seed(rec),
                                 max_iteration=run.cfg.matching.ransac_max_iteration,
-                                estimator=run.estimator, sc2_params=sc2_params)
+                                estimator=run.estimator, sc2_params=sc2_params, features=feats)
+            # data: loading and the FPFH features of the fragments not cached yet; fpfh_<estimator>:
+            # the feature matching and the estimator
             T, seconds = res["transform"], {"data": t_data, f"fpfh_{run.estimator}": res["seconds"]}
             if run.refine != "none":
                 t1 = time.perf_counter()
@@ -146,5 +152,23 @@ def fpfh_rows(run: BenchmarkRun) -> Dict[str, List[PairRow]]:
             fh.flush()
             done[key] = row
             run.stats.pairs_registered += 1
+    run.stats.fpfh_from_cache += features.hits
     return {"all": [done[RowKey(r.scene, r.i, r.j, run.method, None, "all")] for r in run.records]}
+
+
+def _fpfh_pair_features(run: BenchmarkRun, rec: PairRecord, cache: LRUCache, voxel: float):
+    """(src, tgt) fpfh.fpfh_features of the pair (src = fragment j, tgt = fragment i, turned when
+    --rotate turns it), each from ``cache`` when an earlier pair computed it."""
+    from rgm_scene.fpfh import fpfh_features
+
+    out = []
+    for k, motion in ((rec.j, None), (rec.i, run.motions.get((rec.scene, rec.i, rec.j)))):
+        path = fragment_path(run.fragments_root, rec.scene, k)
+        if motion is not None or cache.max_bytes == 0:
+            raw = load_fragment(path)
+            out.append(fpfh_features(raw if motion is None else apply_transform(raw, motion), voxel))
+        else:
+            out.append(cache.get_or_make((file_digest(path), float(voxel)),
+                                         lambda: fpfh_features(load_fragment(path), voxel)))
+    return tuple(out)
 

@@ -156,6 +156,18 @@ def test_fragment_cache_is_keyed_by_content_and_voxel(tmp_path):
     assert file_digest(path) != "" and len(file_digest(path)) == 64
 
 
+def test_fpfh_feature_cache_gives_the_uncached_rows(setup, tmp_path):
+    """FPFH rows with each fragment's features cached and with the cache off: the same rows (every
+    field but the timings), and the cache hits whenever a fragment recurs."""
+    on = _run(setup, tmp_path / "on", method="fpfh", max_pairs=4)
+    off = _run(setup, tmp_path / "off", method="fpfh", max_pairs=4, fragment_cache_mb=0)
+    records = benchmark_records(SPLIT, setup[0])[:4]
+    fragments = {(r.scene, k) for r in records for k in (r.i, r.j)}
+    assert on["stats"]["fpfh_from_cache"] == 2 * len(records) - len(fragments) > 0
+    assert off["stats"]["fpfh_from_cache"] == 0
+    assert _rows(tmp_path / "on") == _rows(tmp_path / "off") and on["per_num_corr"] == off["per_num_corr"]
+
+
 def test_fragment_cache_gives_the_uncached_results(setup, tmp_path, monkeypatch):
     """The benchmark with the LRU on (one worker, so the hits happen in a spawned process too) and
     off: the same cache files array for array and the same rows; on, each fragment loads once and

@@ -12,11 +12,11 @@ from typing import Dict, Optional, Sequence
 import numpy as np
 
 from rgm_scene import runtime
-from rgm_scene.benchmark.context import BenchmarkRun, pair_data_identity, pair_seed, progress_bar
+from rgm_scene.benchmark.context import BenchmarkRun, load_target, pair_data_identity, pair_seed, progress_bar
 from rgm_scene.config import Config
-from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
+from rgm_scene.data.threedmatch import PairRecord, fragment_path
 from rgm_scene.fragment_cache import DEFAULT_MB, FragmentCache, SuperpointCache
-from rgm_scene.geometry import apply_transform, voxelize
+from rgm_scene.geometry import voxelize
 from rgm_scene.pipeline import infer
 
 
@@ -51,10 +51,8 @@ class InferenceItems:
         t0 = time.perf_counter()
         voxel = self.cfg.data.voxel_size
         src_key, src = self.fragments.voxelized_with_key(fragment_path(self.fragments_root, rec.scene, rec.j), voxel)
-        motion = self.motions.get((rec.scene, rec.i, rec.j))
-        if motion is not None:   # --rotate turns the raw target before it is voxelised: no cache
-            raw = load_fragment(fragment_path(self.fragments_root, rec.scene, rec.i))
-            tgt_key, tgt = None, voxelize(apply_transform(raw, motion), voxel)
+        if (rec.scene, rec.i, rec.j) in self.motions:   # --rotate turns the raw target first: no cache
+            tgt_key, tgt = None, voxelize(load_target(self.fragments_root, rec, self.motions), voxel)
         else:
             tgt_key, tgt = self.fragments.voxelized_with_key(fragment_path(self.fragments_root, rec.scene, rec.i), voxel)
         item = {"index": k, "src": src, "tgt": tgt, "keys": (src_key, tgt_key)}

@@ -118,14 +118,18 @@ def pair_data_identity(run: BenchmarkRun, rec: PairRecord, ground_truth: bool = 
     return h.hexdigest()[:20]
 
 
+def load_target(fragments_root, rec: PairRecord, motions: Optional[dict] = None):
+    """The raw target fragment i (N, 3) float32 metres, turned by ``motions[(scene, i, j)]`` (4, 4)
+    when there is one (--rotate)."""
+    tgt = load_fragment(fragment_path(fragments_root, rec.scene, rec.i))
+    motion = (motions or {}).get((rec.scene, rec.i, rec.j))
+    return tgt if motion is None else apply_transform(tgt, motion)
+
+
 def load_pair(fragments_root, rec: PairRecord, motions: Optional[dict] = None):
     """(src, tgt) raw fragments (N, 3) float32 metres: src = fragment j, tgt = fragment i, turned by
     ``motions[(scene, i, j)]`` (4, 4) when there is one (--rotate)."""
-    src, tgt = (load_fragment(fragment_path(fragments_root, rec.scene, k)) for k in (rec.j, rec.i))
-    motion = (motions or {}).get((rec.scene, rec.i, rec.j))
-    if motion is not None:
-        tgt = apply_transform(tgt, motion)
-    return src, tgt
+    return load_fragment(fragment_path(fragments_root, rec.scene, rec.j)), load_target(fragments_root, rec, motions)
 
 
 def read_rows(path: Path) -> Dict[RowKey, PairRow]:

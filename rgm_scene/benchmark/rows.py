@@ -12,11 +12,11 @@ import numpy as np
 
 from rgm_scene import runtime
 from rgm_scene.benchmark.cache import cache_path, run_inference, stale_records
-from rgm_scene.benchmark.context import BenchmarkRun, pair_seed, progress_bar, read_rows
+from rgm_scene.benchmark.context import BenchmarkRun, load_target, pair_seed, progress_bar, read_rows
 from rgm_scene.confidence import evidence
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
 from rgm_scene.fragment_cache import LRUCache, file_digest
-from rgm_scene.geometry import apply_transform, voxelize
+from rgm_scene.geometry import voxelize
 from rgm_scene.pipeline import PairOutput, final_estimate, match
 from rgm_scene.refine import refine_transform
 from rgm_scene.report import PairRow, RowKey, score_pair
@@ -161,14 +161,12 @@ def _fpfh_pair_features(run: BenchmarkRun, rec: PairRecord, cache: LRUCache, vox
     --rotate turns it), each from ``cache`` when an earlier pair computed it."""
     from rgm_scene.fpfh import fpfh_features
 
-    out = []
-    for k, motion in ((rec.j, None), (rec.i, run.motions.get((rec.scene, rec.i, rec.j)))):
+    def cached(k: int):
         path = fragment_path(run.fragments_root, rec.scene, k)
-        if motion is not None or cache.max_bytes == 0:
-            raw = load_fragment(path)
-            out.append(fpfh_features(raw if motion is None else apply_transform(raw, motion), voxel))
-        else:
-            out.append(cache.get_or_make((file_digest(path), float(voxel)),
-                                         lambda: fpfh_features(load_fragment(path), voxel)))
-    return tuple(out)
+        if cache.max_bytes == 0:   # off: no hashing either
+            return fpfh_features(load_fragment(path), voxel)
+        return cache.get_or_make((file_digest(path), float(voxel)), lambda: fpfh_features(load_fragment(path), voxel))
 
+    if (rec.scene, rec.i, rec.j) in run.motions:   # a turned target is voxelised after the turn: never cached
+        return cached(rec.j), fpfh_features(load_target(run.fragments_root, rec, run.motions), voxel)
+    return cached(rec.j), cached(rec.i)

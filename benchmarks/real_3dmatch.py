@@ -13,8 +13,8 @@ Before any work it checks the set is complete (8 scenes, 433 fragments, 1623 3DM
 3DLoMatch pairs, gt.info beside every gt.log) and stops with one line naming what is missing. Then
 it runs, per split, each method on the original pairs and on the rotated ones (``rgm-benchmark
 --rotate SEED``: every target fragment turned by its own random rotation, uniform over SO(3)):
-RGM (``--checkpoint``, default the shipped one, at ``--num-corr``) and FPFH + RANSAC at each
-``--fpfh-voxels`` (0.025 m: the literature's setting and ``--method fpfh``'s default, the
+RGM (``--checkpoint``, default the shipped one, at ``--num-corr``) and FPFH at each
+``--fpfh-voxels``, each with every final estimator of ``--estimators`` (RANSAC, SC2-PCR) (0.025 m: the literature's setting and ``--method fpfh``'s default, the
 dataclass's data.voxel_size; 0.05 m: the shipped config's data.voxel_size). ``--every N`` keeps
 every Nth pair of each scene (gt.log order), written as a benchmark-list folder under
 ``<out>/lists``; ``--max-pairs`` cuts each split further (smoke runs). Each row is an ordinary
@@ -145,25 +145,33 @@ class Row:
     method: str                  # rgm | fpfh
     voxel: Optional[float]       # fpfh's data.voxel_size (RGM: its checkpoint's)
     rotate: Optional[int]        # --rotate seed, None = original pairs
+    estimator: str = "ransac"    # the final estimate's: ransac | sc2 (shares the ransac row's folder and cache)
 
     @property
     def label(self) -> str:
+        """The row's rgm-benchmark out folder (an sc2 row writes into its <method>-sc2/ inside it)."""
         name = self.method if self.voxel is None else f"{self.method}_voxel{self.voxel:g}"
         return name if self.rotate is None else f"{name}_rotate{self.rotate}"
 
     @property
     def title(self) -> str:
-        name = "RGM" if self.method == "rgm" else f"FPFH + RANSAC, voxel {self.voxel:g} m"
+        est = ESTIMATOR_TITLES[self.estimator]
+        name = (("RGM" if self.estimator == "ransac" else f"RGM + {est}") if self.method == "rgm"
+                else f"FPFH + {est}, voxel {self.voxel:g} m")
         return name + ("" if self.rotate is None else f", rotated (--rotate {self.rotate})")
 
 
-def plan_rows(splits, methods, voxels, orientations, seed) -> List[Row]:
+ESTIMATOR_TITLES = {"ransac": "RANSAC", "sc2": "SC2-PCR"}
+
+
+def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",)) -> List[Row]:
     rows = []
     for split in splits:
         for method in methods:
             for voxel in ([None] if method == "rgm" else voxels):
                 for o in orientations:
-                    rows.append(Row(split, method, voxel, None if o == "original" else seed))
+                    for est in estimators:
+                        rows.append(Row(split, method, voxel, None if o == "original" else seed, est))
     return rows
 
 
@@ -179,7 +187,7 @@ def run_row(row: Row, bench: Path, frags: Path, out: Path, a) -> dict:
         row.split, None, out / row.split / row.label, method=row.method, checkpoint=a.checkpoint,
         num_corr=[a.num_corr] if row.method == "rgm" else None, device=a.device, cfg=cfg,
         max_pairs=a.max_pairs, progress=not a.no_progress, benchmark_root=bench,
-        fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate))
+        fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate, estimator=row.estimator))
 
 
 def _summary(results: dict) -> dict:
@@ -266,6 +274,9 @@ def parser() -> argparse.ArgumentParser:
                     help="FPFH voxel sizes in metres (default 0.025, the literature's and --method fpfh's "
                          "default, and 0.05, the shipped config's data.voxel_size)")
     ap.add_argument("--orientations", nargs="+", choices=("original", "rotated"), default=["original", "rotated"])
+    ap.add_argument("--estimators", nargs="+", choices=tuple(ESTIMATOR_TITLES), default=["ransac"],
+                    help="final estimators per method (default ransac; sc2: SC2-PCR, docs/estimators.md). "
+                         "An RGM sc2 row reuses the ransac row's inference cache")
     ap.add_argument("--rotate", type=int, default=0, metavar="SEED", help="the rotated rows' --rotate seed")
     ap.add_argument("--checkpoint", default=str(default_checkpoint()))
     ap.add_argument("--num-corr", type=positive_int, default=RGM_NUM_CORR, help="RGM's top-k")
@@ -294,7 +305,7 @@ def main(argv=None) -> int:
         return 1
     a.out.mkdir(parents=True, exist_ok=True)
     done = []
-    for row in plan_rows(a.splits, a.methods, a.fpfh_voxels, a.orientations, a.rotate):
+    for row in plan_rows(a.splits, a.methods, a.fpfh_voxels, a.orientations, a.rotate, a.estimators):
         lists = subset_lists(bench, row.split, a.every, a.out)
         print(f"[real_3dmatch] {row.split}: {row.title} -> {a.out / row.split / row.label}", file=sys.stderr)
         done.append((row, run_row(row, lists, frags, a.out, a)))

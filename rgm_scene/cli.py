@@ -204,6 +204,10 @@ def benchmark_parser() -> Parser:
                         "SO(3) and seeded by SEED and the pair, about its centroid, the ground truth with it "
                         "(the official RMSE of every estimate error unchanged): rotation robustness; use "
                         "another --out than the unrotated run's")
+    p.add_argument("--checkpoint-per-scene", nargs="+", default=None, metavar="CKPT",
+                   help="score each scene with the one of these checkpoints whose recorded training scenes "
+                        "exclude it (the scene-held-out folds, docs/real_training.md): one run per checkpoint "
+                        "under <out>/per_checkpoint/, the merged results in <out>; replaces --checkpoint")
     p.add_argument("--allow-seen-scenes", action="store_true",
                    help="score a checkpoint on scenes it was trained on (refused otherwise; results.json "
                         "lists them under scored_on_trained_scenes)")
@@ -237,7 +241,17 @@ def benchmark_main(argv=None):
                          ("--benchmark-root", a.benchmark_root), ("--fragments-root", a.fragments_root)):
         if folder is not None and not Path(folder).is_dir():
             p.error(f"argument {flag}: folder not found: {folder}")
-    if split_method(a.method)[0] == "rgm" and not Path(a.checkpoint).is_file():
+    if a.checkpoint_per_scene is not None:
+        if a.checkpoint != DEFAULT_CHECKPOINT:
+            p.error("argument --checkpoint-per-scene: not with --checkpoint (it names the checkpoints)")
+        if split_method(a.method)[0] != "rgm":
+            p.error(f"argument --checkpoint-per-scene: method {a.method} runs no network")
+        if a.allow_seen_scenes:
+            p.error("argument --checkpoint-per-scene: not with --allow-seen-scenes (it scores held-out scenes only)")
+        for ck in a.checkpoint_per_scene:
+            if not Path(ck).is_file():
+                p.error(f"argument --checkpoint-per-scene: file not found: {ck}")
+    elif split_method(a.method)[0] == "rgm" and not Path(a.checkpoint).is_file():
         p.error(f"argument --checkpoint: file not found: {a.checkpoint}")
     _device(p, a.device)
     with p.logging_for(a):
@@ -249,7 +263,12 @@ def benchmark_main(argv=None):
                                    fragments_root=a.fragments_root, num_workers=a.num_workers, rotate=a.rotate,
                                    estimator=a.estimator, fragment_cache_mb=a.fragment_cache_mb,
                                    allow_seen_scenes=a.allow_seen_scenes)
-        results = _run(p.prog, run_benchmark, request)
+        if a.checkpoint_per_scene is not None:
+            from rgm_scene.benchmark import run_per_scene_checkpoints
+
+            results = _run(p.prog, run_per_scene_checkpoints, request, a.checkpoint_per_scene)
+        else:
+            results = _run(p.prog, run_benchmark, request)
     if results is not None:  # None on torchrun ranks other than 0
         print(format_table(results))
         low = {k: s["low_confidence"] for k, s in results["per_num_corr"].items() if s["low_confidence"]}

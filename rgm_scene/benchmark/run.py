@@ -339,14 +339,21 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
     return results
 
 
-def _results(split, method, tau, checkpoint, run: BenchmarkRun, per_setting) -> dict:
+def pair_timing(method: str, per_setting) -> dict:
+    """Mean seconds per pair of each stage over every setting's rows; for RGM also
+    ``total_one_num_corr``: a whole pair = data + network (every pass) + the test-time RANSAC +
+    Soft2Hard + the estimator (+ ICP) for one num-corr setting."""
     used = [r for rows in per_setting.values() for r in rows]
     timing = timing_summary(used)
-    if split_method(method)[0] == "rgm" and used:
-        # A whole pair = data + network (every pass) + the test-time RANSAC + Soft2Hard + RANSAC
-        # (+ ICP) for one num-corr setting.
+    base, refine = split_method(method)
+    if base == "rgm" and used:
         timing["total_one_num_corr"] = sum(timing.get(k, 0.0) for k in
-                                           ("data", "network", "prealign", "soft2hard", run.estimator, run.refine))
+                                           ("data", "network", "prealign", "soft2hard", method_estimator(method), refine))
+    return timing
+
+
+def _results(split, method, tau, checkpoint, run: BenchmarkRun, per_setting) -> dict:
+    timing = pair_timing(method, per_setting)
     m = run.cfg.matching
     refine = None if run.refine == "none" else {
         "method": run.refine, "distances": run.cfg.icp_distances(), "max_iteration": m.icp_max_iteration}

@@ -80,3 +80,23 @@ def test_script_refuses_an_incomplete_set_before_any_work(tiny_root, script, tmp
     err = capsys.readouterr().err
     assert rc == 1 and err.count("\n") == 1 and "scene-a/cloud_bin_0" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_sc2_rows_beside_ransac_share_the_folder_and_cache(tiny_root, script, tiny_setup, tmp_path, capsys):
+    _, ckpt, _ = tiny_setup
+    out = tmp_path / "out"
+    rc = script.main(["--benchmark-root", str(tiny_root), "--fragments-root", str(tiny_root), "--out", str(out),
+                      "--checkpoint", str(ckpt), "--splits", "3DMatch", "--max-pairs", "3", "--fpfh-voxels", "0.1",
+                      "--orientations", "original", "--estimators", "ransac", "sc2", "--num-corr", "100",
+                      "--no-progress"])
+    assert rc == 0
+    page = capsys.readouterr().out
+    titles = [ln.split(" | ")[2] for ln in page.splitlines() if ln.startswith("| 3DMatch |")]
+    assert titles == ["RGM", "RGM + SC2-PCR", "FPFH + RANSAC, voxel 0.1 m", "FPFH + SC2-PCR, voxel 0.1 m"]
+    stored = json.loads((out / "real_3dmatch.json").read_text())
+    by = {(d["label"], d["row"]["estimator"]): d["results"] for d in stored}
+    assert by[("rgm", "sc2")]["method"] == "rgm-sc2" and by[("fpfh_voxel0.1", "sc2")]["method"] == "fpfh-sc2"
+    assert by[("rgm", "ransac")]["stats"]["network_calls"] > 0
+    assert by[("rgm", "sc2")]["stats"]["network_calls"] == 0   # the ransac row's inference cache
+    assert (out / "3DMatch" / "rgm" / "rgm-sc2" / "results.json").is_file()
+    assert (out / "3DMatch" / "fpfh_voxel0.1" / "fpfh-sc2" / "results.json").is_file()

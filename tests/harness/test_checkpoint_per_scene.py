@@ -1,0 +1,101 @@
+"""rgm-benchmark --checkpoint-per-scene: each scene scored by the checkpoint that never saw it."""
+import json
+
+import pytest
+
+from harness_utils import make_3dmatch_root
+from rgm_scene.benchmark import BenchmarkRequest, assign_checkpoints, run_benchmark, run_per_scene_checkpoints
+from rgm_scene.checkpoint import load_checkpoint, save_checkpoint
+from rgm_scene.cli import benchmark_main
+
+
+def _fold_checkpoint(src, dst, scenes):
+    ck = load_checkpoint(src)
+    ck["trained_scenes"] = list(scenes)
+    save_checkpoint(dst, ck)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def two_folds(tiny_setup, tmp_path_factory):
+    """A two-scene root and two checkpoints with the same weights, each recording the other scene."""
+    _, ckpt, _ = tiny_setup
+    tmp = tmp_path_factory.mktemp("folds")
+    root = tmp / "bench"
+    make_3dmatch_root(root, scene="scene-a", seed=1)
+    make_3dmatch_root(root, scene="scene-b", seed=2, pairs=((0, 2), (1, 3)))
+    fold_a = _fold_checkpoint(ckpt, tmp / "fold_a.pt", ["scene-b"])   # scored on scene-a
+    fold_b = _fold_checkpoint(ckpt, tmp / "fold_b.pt", ["scene-a"])
+    return ckpt, root, fold_a, fold_b
+
+
+def test_each_scene_goes_to_the_checkpoint_that_never_saw_it(two_folds):
+    _, _, fold_a, fold_b = two_folds
+    assert assign_checkpoints([fold_b, fold_a], ["scene-a", "scene-b", "scene-a"]) == {
+        "scene-a": fold_a, "scene-b": fold_b}
+
+
+def test_merged_run_equals_one_model_scoring_every_pair(two_folds, tmp_path):
+    # same weights in both fold files: the merged rows must be exactly one plain run's
+    ckpt, root, fold_a, fold_b = two_folds
+    req = BenchmarkRequest("3DMatch", root, tmp_path / "per_scene", num_corr=[50, 100], device="cpu", progress=False)
+    merged = run_per_scene_checkpoints(req, [fold_a, fold_b])
+    plain = run_benchmark(BenchmarkRequest("3DMatch", root, tmp_path / "plain", checkpoint=ckpt, num_corr=[50, 100],
+                                           device="cpu", progress=False))
+    assert merged["n_pairs_all"] == plain["n_pairs_all"] == 5
+    assert merged["checkpoint_per_scene"] == {"scene-a": str(fold_a), "scene-b": str(fold_b)}
+    assert len(merged["per_checkpoint_runs"]) == 2
+    for k in ("50", "100"):
+        m, p = merged["per_num_corr"][k], plain["per_num_corr"][k]
+        for key in ("RR", "RR_pair_averaged", "FMR", "IR", "per_scene", "RR_ci", "n_pairs"):
+            assert m[key] == p[key], (k, key)
+    on_disk = json.loads((tmp_path / "per_scene" / "results.json").read_text())
+    assert on_disk["per_num_corr"]["50"]["per_scene"].keys() == {"scene-a", "scene-b"}
+    assert (tmp_path / "per_scene" / "est_traj" / "3DMatch" / "50" / "scene-b" / "est.log").is_file()
+    # each sub-run saw only its own scenes, scored by its own checkpoint
+    subs = [json.loads((tmp_path / "per_scene" / "per_checkpoint" / n / "results.json").read_text())
+            for n in ("0_fold_a", "1_fold_b")]
+    assert [list(s["per_num_corr"]["50"]["per_scene"]) for s in subs] == [["scene-a"], ["scene-b"]]
+    assert [s["scored_on_trained_scenes"] for s in subs] == [[], []]
+
+
+def test_refusals_name_the_problem(two_folds, tmp_path):
+    ckpt, root, fold_a, fold_b = two_folds
+    both = _fold_checkpoint(ckpt, tmp_path / "both.pt", ["scene-a", "scene-b"])
+    none_seen = _fold_checkpoint(ckpt, tmp_path / "other.pt", ["scene-z"])
+    with pytest.raises(ValueError, match="scene-a was in the training of every checkpoint"):
+        assign_checkpoints([fold_b, both], ["scene-a"])
+    with pytest.raises(ValueError, match="scene-a is held out by 2 checkpoints"):
+        assign_checkpoints([fold_a, none_seen], ["scene-a"])
+    with pytest.raises(ValueError, match="records no training scenes"):
+        assign_checkpoints([fold_a, _fold_checkpoint(ckpt, tmp_path / "unrecorded.pt", [])], ["scene-a"])
+    with pytest.raises(ValueError, match="two or more different checkpoints"):
+        assign_checkpoints([fold_a, fold_a], ["scene-a"])
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match="scene-b was in the training of every checkpoint"):
+        run_per_scene_checkpoints(BenchmarkRequest("3DMatch", root, out, device="cpu", progress=False), [fold_a, both])
+    assert not out.exists()   # refused before any work
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--checkpoint", "{a}"], "not with --checkpoint"),
+    (["--method", "fpfh"], "runs no network"),
+    (["--allow-seen-scenes"], "not with --allow-seen-scenes"),
+])
+def test_cli_refuses_conflicting_flags(two_folds, tmp_path, capsys, extra, message):
+    _, root, fold_a, fold_b = two_folds
+    argv = ["--split", "3DMatch", "--data-root", str(root), "--out", str(tmp_path / "o"),
+            "--checkpoint-per-scene", str(fold_a), str(fold_b)] + [e.format(a=fold_a) for e in extra]
+    with pytest.raises(SystemExit) as exc:
+        benchmark_main(argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_missing_checkpoint_is_named(two_folds, tmp_path, capsys):
+    _, root, fold_a, _ = two_folds
+    with pytest.raises(SystemExit):
+        benchmark_main(["--split", "3DMatch", "--data-root", str(root), "--out", str(tmp_path / "o"),
+                        "--checkpoint-per-scene", str(fold_a), str(tmp_path / "nope.pt")])
+    err = capsys.readouterr().err
+    assert "--checkpoint-per-scene: file not found" in err and "nope.pt" in err

@@ -96,3 +96,21 @@ def test_shipped_folds_cover_the_official_scenes_in_two_balanced_halves():
             pairs[folds.fold_of(rec.scene)] += 1
     assert sum(pairs.values()) == 1623 + 1781
     assert max(pairs.values()) - min(pairs.values()) < 0.05 * sum(pairs.values())
+
+
+@pytest.mark.parametrize("fold", ["A", "B"])
+def test_fold_training_configs_train_the_shipped_model_on_their_own_lists(fold):
+    """configs/real_fold_<F>.yaml: the full-rotation config's model (so a fine-tune from the
+    shipped checkpoint loads), fold F's lists, its own out folder."""
+    from rgm_scene.config import load_config
+
+    cfg = load_config(REPO / "configs" / f"real_fold_{fold}.yaml")
+    so3 = load_config(REPO / "configs" / "synthmatch_so3.yaml")
+    assert cfg.backbone == so3.backbone and cfg.head == so3.head and cfg.loss == so3.loss
+    assert cfg.data.augment == so3.data.augment and cfg.data.augment.rotation_sampling == "so3"
+    assert (cfg.data.train_list, cfg.data.val_list) == (f"data/real_folds/{fold}_train.pkl",
+                                                        f"data/real_folds/{fold}_val.pkl")
+    assert cfg.train.out_dir == f"training/real_fold_{fold}"
+    assert cfg.train.init_from == "rgm_scene/checkpoints/synthmatch.pt" and cfg.train.val_rotated
+    folds = load_folds(REPO / "configs" / "real_folds.yaml")
+    assert fold in folds.folds

@@ -96,7 +96,12 @@ def _compatibility(X: torch.Tensor, Y: torch.Tensor, d_thr: float, block: int) -
     C = torch.empty(K, K, dtype=torch.bool, device=X.device)
     for r in range(0, K, block):
         s = slice(r, min(r + block, K))
-        C[s] = (torch.cdist(X[s], X) - torch.cdist(Y[s], Y)).abs() < d_thr
+        d = torch.cdist(X[s], X)
+        d.sub_(torch.cdist(Y[s], Y)).abs_()   # in place: the elementwise passes cost more than cdist
+        C[s] = d < d_thr
+    # Row blocks round differently, so a pair on the threshold could differ from its mirror;
+    # the SC2 code below relies on C being exactly symmetric.
+    C &= C.T.clone()
     idx = torch.arange(K, device=X.device)
     C[idx, idx] = False
     return C
@@ -133,7 +138,9 @@ def _sc2_row_sums(C: torch.Tensor, block: int) -> torch.Tensor:
             if c < r:
                 continue
             cs = slice(c, min(c + b, K))
-            part = (left @ C[:, cs].float()) * C[rs, cs]
+            # C[:, cs] is C[cs].T (C symmetric): converting rows is a contiguous copy and the
+            # transposed operand costs the product nothing, half the time of the column slice
+            part = (left @ C[cs].float().T) * C[rs, cs]
             out[rs] += part.sum(1)
             if c > r:
                 out[cs] += part.sum(0)

@@ -24,9 +24,9 @@ There is no random step: the same input gives the same result on every call; C a
 integer-valued and exact in float32 (K < 2^24), so seeds and consensus sets are the same on every
 device and thread count, and only the float rounding of the SVDs can differ.
 
-Memory: C is held as a (K, K) bool matrix (K^2 bytes: 1 MB at 1,000, 100 MB at 10,000); SC2 is
-never stored whole but made in blocks of at most ``block`` rows and columns (float32 (block, K)
-and (K, block) operands), so the peak is about K^2 + 8 K block + 4 block^2 bytes plus the
+Memory: C is held as a (K, K) bool matrix (K^2 bytes: 1 MB at 1,000, 100 MB at 10,000), made
+symmetric block by block; SC2 is never stored whole but made in blocks of at most ``block`` rows
+and columns (float32 (block, K) and (K, block) operands), so the peak is about K^2 + 8 K block + 4 block^2 bytes plus the
 (seeds, k1, k1) local matrices: about 190 MB at K = 10,000 with the default block of 1,024.
 Time: about 1.65 K^3 flops at 4 row blocks (SC2's row sums over the upper block triangle,
 then the seed_ratio * K seeds' rows), tending to 1.4 K^3 with many blocks.
@@ -100,8 +100,14 @@ def _compatibility(X: torch.Tensor, Y: torch.Tensor, d_thr: float, block: int) -
         d.sub_(torch.cdist(Y[s], Y)).abs_()   # in place: the elementwise passes cost more than cdist
         C[s] = d < d_thr
     # Row blocks round differently, so a pair on the threshold could differ from its mirror;
-    # the SC2 code below relies on C being exactly symmetric.
-    C &= C.T.clone()
+    # the SC2 code below relies on C being exactly symmetric. Block by block: no second (K, K).
+    for r in range(0, K, block):
+        rs = slice(r, min(r + block, K))
+        for c in range(r, K, block):
+            cs = slice(c, min(c + block, K))
+            both = C[rs, cs] & C[cs, rs].T
+            C[rs, cs] = both
+            C[cs, rs] = both.T
     idx = torch.arange(K, device=X.device)
     C[idx, idx] = False
     return C

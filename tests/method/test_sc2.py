@@ -35,6 +35,7 @@ def test_compatibility_and_second_order_match_brute_force_in_any_block_size():
     for block in (7, 40, 1024):
         C = _compatibility(Xt, Yt, 0.1, block)
         np.testing.assert_array_equal(C.numpy(), C_ref.astype(bool))
+        assert torch.equal(C, C.T)         # symmetric by construction, whatever the row blocks
         rows = torch.tensor([0, 5, 39, 17])
         np.testing.assert_array_equal(_sc2_rows(C, rows, block).numpy(), S_ref[rows.numpy()])
     for block in (7, 10, 13, 64, 1024):    # the row-sum blocks are at least 64 rows: K = 40 is one

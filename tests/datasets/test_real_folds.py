@@ -114,3 +114,21 @@ def test_fold_training_configs_train_the_shipped_model_on_their_own_lists(fold):
     assert cfg.train.init_from == "rgm_scene/checkpoints/synthmatch.pt" and cfg.train.val_rotated
     folds = load_folds(REPO / "configs" / "real_folds.yaml")
     assert fold in folds.folds
+
+
+@pytest.mark.parametrize("fold", ["A", "B"])
+def test_fifteen_degree_fold_configs_differ_only_in_augmentation_and_schedule(fold):
+    import dataclasses
+
+    from rgm_scene.config import load_config
+
+    base = load_config(REPO / "configs" / f"real_fold_{fold}.yaml")
+    rot15 = load_config(REPO / "configs" / f"real_fold_{fold}_rot15.yaml")
+    shipped_aug = load_config(REPO / "configs" / "synthmatch.yaml").data.augment
+    assert rot15.data.augment == shipped_aug and shipped_aug.rotation_deg == 15.0
+    assert dataclasses.replace(rot15.data, augment=base.data.augment) == base.data
+    assert rot15.backbone == base.backbone and rot15.head == base.head and rot15.loss == base.loss
+    same = {"epochs", "milestones", "out_dir"}
+    assert {k: v for k, v in dataclasses.asdict(rot15.train).items() if k not in same} == \
+        {k: v for k, v in dataclasses.asdict(base.train).items() if k not in same}
+    assert rot15.train.out_dir == f"training/real_fold_{fold}_rot15"

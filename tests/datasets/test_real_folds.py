@@ -132,3 +132,19 @@ def test_fifteen_degree_fold_configs_differ_only_in_augmentation_and_schedule(fo
     assert {k: v for k, v in dataclasses.asdict(rot15.train).items() if k not in same} == \
         {k: v for k, v in dataclasses.asdict(base.train).items() if k not in same}
     assert rot15.train.out_dir == f"training/real_fold_{fold}_rot15"
+
+
+def test_all_scenes_config_is_the_fold_recipe_on_every_scene():
+    import dataclasses
+
+    from rgm_scene.config import load_config
+
+    fold = load_config(REPO / "configs" / "real_fold_A_rot15.yaml")
+    every = load_config(REPO / "configs" / "real_all_rot15.yaml")
+    assert (every.data.train_list, every.data.val_list) == (f"data/real_folds/{ALL_SCENES}_train.pkl",
+                                                            f"data/real_folds/{ALL_SCENES}_val.pkl")
+    assert dataclasses.replace(every.data, train_list=fold.data.train_list, val_list=fold.data.val_list) == fold.data
+    assert every.backbone == fold.backbone and every.head == fold.head and every.loss == fold.loss
+    differ = {"out_dir", "val_max_pairs", "val_rotated"}
+    assert {k: v for k, v in dataclasses.asdict(every.train).items() if k not in differ} == \
+        {k: v for k, v in dataclasses.asdict(fold.train).items() if k not in differ}

@@ -1,5 +1,6 @@
 """rgm-benchmark --checkpoint-per-scene: each scene scored by the checkpoint that never saw it."""
 import json
+from pathlib import Path
 
 import pytest
 
@@ -7,6 +8,8 @@ from harness_utils import make_3dmatch_root
 from rgm_scene.benchmark import BenchmarkRequest, assign_checkpoints, run_benchmark, run_per_scene_checkpoints
 from rgm_scene.checkpoint import load_checkpoint, save_checkpoint
 from rgm_scene.cli import benchmark_main
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _fold_checkpoint(src, dst, scenes):
@@ -99,3 +102,19 @@ def test_cli_missing_checkpoint_is_named(two_folds, tmp_path, capsys):
                         "--checkpoint-per-scene", str(fold_a), str(tmp_path / "nope.pt")])
     err = capsys.readouterr().err
     assert "--checkpoint-per-scene: file not found" in err and "nope.pt" in err
+
+
+def test_shipped_fold_checkpoints_hold_out_exactly_their_folds():
+    """rgm_scene/checkpoints/real_fold_{A,B}.pt: each trained on the other fold's scenes only, so
+    --checkpoint-per-scene gives every official test scene to its own fold's checkpoint."""
+    from rgm_scene.checkpoint import trained_scenes
+    from rgm_scene.data.real_folds import load_folds
+    from rgm_scene.paths import default_checkpoint
+
+    folds = load_folds(REPO / "configs" / "real_folds.yaml")
+    ckpts = {f: default_checkpoint().parent / f"real_fold_{f}.pt" for f in folds.folds}
+    for f, ck in ckpts.items():
+        assert trained_scenes(ck) == folds.training_scenes(f)
+    every = [s for scenes in folds.folds.values() for s in scenes]
+    chosen = assign_checkpoints(list(ckpts.values()), every)
+    assert chosen == {s: ckpts[folds.fold_of(s)] for s in every}

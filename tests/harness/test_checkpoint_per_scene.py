@@ -118,3 +118,24 @@ def test_shipped_fold_checkpoints_hold_out_exactly_their_folds():
     every = [s for scenes in folds.folds.values() for s in scenes]
     chosen = assign_checkpoints(list(ckpts.values()), every)
     assert chosen == {s: ckpts[folds.fold_of(s)] for s in every}
+
+
+def test_all_scenes_checkpoint_is_refused_on_every_official_test_scene(tmp_path):
+    """rgm_scene/checkpoints/real_all.pt saw all 8 test scenes: any 3DMatch test pair is refused,
+    before any work, unless forced (and then labelled)."""
+    from rgm_scene.checkpoint import trained_scenes
+    from rgm_scene.data.real_folds import load_folds
+    from rgm_scene.paths import default_checkpoint
+
+    ck = default_checkpoint().parent / "real_all.pt"
+    folds = load_folds(REPO / "configs" / "real_folds.yaml")
+    every = sorted(s for scenes in folds.folds.values() for s in scenes)
+    assert trained_scenes(ck) == every
+    for scene in (every[0], every[-1]):
+        root = tmp_path / scene
+        make_3dmatch_root(root, scene=scene)
+        out = tmp_path / f"out_{scene}"
+        with pytest.raises(ValueError, match=f"trained on 1 scene.*{scene}.*--allow-seen-scenes"):
+            run_benchmark(BenchmarkRequest("3DMatch", root, out, checkpoint=ck, num_corr=[50], device="cpu",
+                                           progress=False))
+        assert not out.exists()

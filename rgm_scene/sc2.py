@@ -26,8 +26,9 @@ device and thread count, and only the float rounding of the SVDs can differ.
 
 Memory: C is held as a (K, K) bool matrix (K^2 bytes: 1 MB at 1,000, 100 MB at 10,000), made
 symmetric block by block; SC2 is never stored whole but made in blocks of at most ``block`` rows
-and columns (float32 (block, K) and (K, block) operands), so the peak is about K^2 + 8 K block + 4 block^2 bytes plus the
-(seeds, k1, k1) local matrices: about 190 MB at K = 10,000 with the default block of 1,024.
+and columns (float32 (block, K) and (K, block) operands), so the peak is about
+K^2 + 8 K block + 4 block^2 bytes plus the (seeds, k1, k1) local matrices: about 190 MB at
+K = 10,000 with the default block of 1,024.
 Time: about 1.65 K^3 flops at 4 row blocks (SC2's row sums over the upper block triangle,
 then the seed_ratio * K seeds' rows), tending to 1.4 K^3 with many blocks.
 """

@@ -100,14 +100,21 @@ class FragmentCache:
         """(key, cloud): :meth:`voxelized`'s cloud and the key it is cached under, (file sha256,
         voxel size), which also names the fragment's superpoints (:class:`SuperpointCache`); key
         None when the cache is off (no hashing then)."""
-        from rgm_scene.data.threedmatch import load_fragment
         from rgm_scene.geometry import voxelize
+
+        return self.derived_with_key(path, voxel_size, voxelize, loader)
+
+    def derived_with_key(self, path, voxel_size: float, make: Callable, loader: Optional[Callable] = None):
+        """(key, ``make(raw cloud, voxel_size)``) of the fragment at ``path``, cached under (file
+        sha256, voxel size); key None when the cache is off (no hashing then). One instance holds
+        one kind of value (voxelised clouds, or e.g. FPFH features), since the key does not name it."""
+        from rgm_scene.data.threedmatch import load_fragment
 
         load = load_fragment if loader is None else loader
         if self.lru.max_bytes == 0:
-            return None, voxelize(load(path), voxel_size)
+            return None, make(load(path), voxel_size)
         key = (file_digest(path), float(voxel_size))
-        return key, self.lru.get_or_make(key, lambda: voxelize(load(Path(path)), voxel_size))
+        return key, self.lru.get_or_make(key, lambda: make(load(Path(path)), voxel_size))
 
 
 class SuperpointCache:

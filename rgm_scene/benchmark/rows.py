@@ -14,8 +14,8 @@ from rgm_scene import runtime
 from rgm_scene.benchmark.cache import cache_path, run_inference, stale_records
 from rgm_scene.benchmark.context import BenchmarkRun, load_target, pair_seed, progress_bar, read_rows
 from rgm_scene.confidence import evidence
-from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
-from rgm_scene.fragment_cache import LRUCache, file_digest
+from rgm_scene.data.threedmatch import PairRecord, fragment_path
+from rgm_scene.fragment_cache import FragmentCache
 from rgm_scene.geometry import voxelize
 from rgm_scene.pipeline import PairOutput, final_estimate, match
 from rgm_scene.refine import refine_transform
@@ -119,7 +119,7 @@ def fpfh_rows(run: BenchmarkRun) -> Dict[str, List[PairRow]]:
     sc2_params = run.cfg.matching.sc2_params() if run.estimator == "sc2" else None
     # a fragment's FPFH features (and voxelised points) once per run, keyed by its file's content
     # and the voxel; a turned target (--rotate) is voxelised after the turn: never cached
-    features = LRUCache(int(run.fragment_cache_mb * 2 ** 20))
+    features = FragmentCache(run.fragment_cache_mb)
     with open(jsonl, "a") as fh:
         for rec in progress_bar(run.records, run.method, run):
             key = RowKey(rec.scene, rec.i, rec.j, run.method, None, "all")
@@ -152,20 +152,17 @@ def fpfh_rows(run: BenchmarkRun) -> Dict[str, List[PairRow]]:
             fh.flush()
             done[key] = row
             run.stats.pairs_registered += 1
-    run.stats.fpfh_from_cache += features.hits
+    run.stats.fpfh_from_cache += features.lru.hits
     return {"all": [done[RowKey(r.scene, r.i, r.j, run.method, None, "all")] for r in run.records]}
 
 
-def _fpfh_pair_features(run: BenchmarkRun, rec: PairRecord, cache: LRUCache, voxel: float):
+def _fpfh_pair_features(run: BenchmarkRun, rec: PairRecord, cache: FragmentCache, voxel: float):
     """(src, tgt) fpfh.fpfh_features of the pair (src = fragment j, tgt = fragment i, turned when
     --rotate turns it), each from ``cache`` when an earlier pair computed it."""
     from rgm_scene.fpfh import fpfh_features
 
     def cached(k: int):
-        path = fragment_path(run.fragments_root, rec.scene, k)
-        if cache.max_bytes == 0:   # off: no hashing either
-            return fpfh_features(load_fragment(path), voxel)
-        return cache.get_or_make((file_digest(path), float(voxel)), lambda: fpfh_features(load_fragment(path), voxel))
+        return cache.derived_with_key(fragment_path(run.fragments_root, rec.scene, k), voxel, fpfh_features)[1]
 
     if (rec.scene, rec.i, rec.j) in run.motions:   # a turned target is voxelised after the turn: never cached
         return cached(rec.j), fpfh_features(load_target(run.fragments_root, rec, run.motions), voxel)

@@ -1,7 +1,8 @@
 """One table of every method label and top-k in benchmark out folders' pairs.jsonl: official RR
 (scene- and pair-averaged), the DGR-style recall beside it (RRE < 15 deg and RTE < 30 cm, over all
 pairs of the list, as SC2-PCR, PointDSC and MAC report 3DMatch / 3DLoMatch), FMR, IR and the
-estimator's seconds per pair (RANSAC or SC2; FPFH: feature matching + estimator; its features are in the rows' data seconds, cached per fragment).
+estimator's seconds per pair (RANSAC or SC2; FPFH: feature matching + estimator; its features are
+in the rows' data seconds, cached per fragment).
 
     python -m benchmarks.estimator_table OUT [OUT ...] [--num-corr 1000] [--markdown]
 """

@@ -14,8 +14,9 @@ Before any work it checks the set is complete (8 scenes, 433 fragments, 1623 3DM
 it runs, per split, each method on the original pairs and on the rotated ones (``rgm-benchmark
 --rotate SEED``: every target fragment turned by its own random rotation, uniform over SO(3)):
 RGM (``--checkpoint``, default the shipped one, at ``--num-corr``) and FPFH at each
-``--fpfh-voxels``, each with every final estimator of ``--estimators`` (RANSAC, SC2-PCR) (0.025 m: the literature's setting and ``--method fpfh``'s default, the
-dataclass's data.voxel_size; 0.05 m: the shipped config's data.voxel_size). ``--every N`` keeps
+``--fpfh-voxels`` (0.025 m: the literature's setting and ``--method fpfh``'s default, the
+dataclass's data.voxel_size; 0.05 m: the shipped config's data.voxel_size), each with every final
+estimator of ``--estimators`` (RANSAC, SC2-PCR). ``--every N`` keeps
 every Nth pair of each scene (gt.log order), written as a benchmark-list folder under
 ``<out>/lists``; ``--max-pairs`` cuts each split further (smoke runs). Each row is an ordinary
 rgm-benchmark out folder ``<out>/<split>/<row>/`` (its cache, pairs.jsonl, results.*, est_traj/),
@@ -35,7 +36,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from rgm_scene.config import Config
+from rgm_scene.config import ESTIMATORS, Config
 from rgm_scene.data.gt_files import read_gt_log
 from rgm_scene.data.threedmatch import FRAGMENT_EXTENSIONS, list_scenes, load_benchmark
 from rgm_scene.paths import default_checkpoint
@@ -161,7 +162,7 @@ class Row:
         return name + ("" if self.rotate is None else f", rotated (--rotate {self.rotate})")
 
 
-ESTIMATOR_TITLES = {"ransac": "RANSAC", "sc2": "SC2-PCR"}
+ESTIMATOR_TITLES = {"ransac": "RANSAC", "sc2": "SC2-PCR"}   # a title for each of config.ESTIMATORS
 
 
 def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",)) -> List[Row]:
@@ -274,7 +275,7 @@ def parser() -> argparse.ArgumentParser:
                     help="FPFH voxel sizes in metres (default 0.025, the literature's and --method fpfh's "
                          "default, and 0.05, the shipped config's data.voxel_size)")
     ap.add_argument("--orientations", nargs="+", choices=("original", "rotated"), default=["original", "rotated"])
-    ap.add_argument("--estimators", nargs="+", choices=tuple(ESTIMATOR_TITLES), default=["ransac"],
+    ap.add_argument("--estimators", nargs="+", choices=ESTIMATORS, default=["ransac"],
                     help="final estimators per method (default ransac; sc2: SC2-PCR, docs/estimators.md). "
                          "An RGM sc2 row reuses the ransac row's inference cache")
     ap.add_argument("--rotate", type=int, default=0, metavar="SEED", help="the rotated rows' --rotate seed")

@@ -51,6 +51,9 @@ matching:
   ransac_max_iteration: 50000
   ransac_confidence: 1.0         # torch RANSAC: adaptive termination below 1 (1 = off, every hypothesis)
   test_time_iterations: 2
+  rotation_hypotheses: 1     # beyond the paper: 12 | 24 | 60 rotation hypotheses for pass 1 (1 = off)
+  rotation_beam: 8           # with hypotheses: the later passes follow this many best ones
+  rotation_margin: 1.5       # another hypothesis replaces src as given only with this x its inliers
   # Beyond the paper: the final estimate's estimator, ransac | sc2 (SC2-PCR, docs/estimators.md);
   # the test-time pre-alignment always uses RANSAC. sc2's settings: the SC2-PCR paper's 3DMatch values.
   estimator: ransac

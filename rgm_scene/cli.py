@@ -15,6 +15,7 @@ from typing import Callable, NoReturn
 from rgm_scene.logs import command_logging, level_of
 from rgm_scene.paths import default_checkpoint, default_synth_root
 from rgm_scene.protocol import ESTIMATOR_SUFFIX, METHODS, SPLITS, split_method
+from rgm_scene.rotation_groups import GROUP_ORDERS
 
 DEFAULT_CHECKPOINT = str(default_checkpoint())
 DEFAULT_SYNTH_ROOT = str(default_synth_root())
@@ -211,6 +212,10 @@ def benchmark_parser() -> Parser:
     p.add_argument("--allow-seen-scenes", action="store_true",
                    help="score a checkpoint on scenes it was trained on (refused otherwise; results.json "
                         "lists them under scored_on_trained_scenes)")
+    p.add_argument("--rotation-hypotheses", type=int, choices=GROUP_ORDERS, default=None, metavar="K",
+                   help="beyond the paper: run pass 1 once per element of the rotation group of order K "
+                        f"({', '.join(map(str, GROUP_ORDERS))}; 1 = off) and keep the best by RANSAC inliers, "
+                        "for pairs turned beyond the model's training augmentation (default: config, 1)")
     p.add_argument("--replace-stale-cache", action="store_true",
                    help="remove a cache in --out made by another checkpoint or network setting "
                         "(and its per-pair results) instead of stopping with an error")
@@ -262,7 +267,8 @@ def benchmark_main(argv=None):
                                    export_corr=a.export_corr, benchmark_root=a.benchmark_root,
                                    fragments_root=a.fragments_root, num_workers=a.num_workers, rotate=a.rotate,
                                    estimator=a.estimator, fragment_cache_mb=a.fragment_cache_mb,
-                                   allow_seen_scenes=a.allow_seen_scenes)
+                                   allow_seen_scenes=a.allow_seen_scenes,
+                                   rotation_hypotheses=a.rotation_hypotheses)
         if a.checkpoint_per_scene is not None:
             from rgm_scene.benchmark import run_per_scene_checkpoints
 
@@ -307,6 +313,10 @@ def register_main(argv=None):
                    help="RANSAC estimate only, without the point-to-plane ICP refinement")
     p.add_argument("--estimator", default=None, choices=tuple(ESTIMATOR_SUFFIX),
                    help="ransac | sc2 (SC2-PCR); default: the checkpoint config's matching.estimator (ransac)")
+    p.add_argument("--rotation-hypotheses", type=int, choices=GROUP_ORDERS, default=None, metavar="K",
+                   help="run pass 1 once per element of the rotation group of order K "
+                        f"({', '.join(map(str, GROUP_ORDERS))}; 1 = off) and keep the best by RANSAC inliers: "
+                        "for scans turned far from each other (default: the checkpoint config's, 1)")
     p.add_argument("--max-superpoints", type=positive_int, default=None,
                    help="stop before the network above this many superpoints per cloud (default: the "
                         "config's data.max_superpoints, 3000; a real 3DMatch fragment gives 90-455)")
@@ -328,7 +338,7 @@ def register_main(argv=None):
     with p.logging_for(a):
         s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr,
                  show=a.show, refine=not a.no_refine, estimator=a.estimator,
-                 max_superpoints=a.max_superpoints)
+                 max_superpoints=a.max_superpoints, rotation_hypotheses=a.rotation_hypotheses)
     name = {"ransac": "RANSAC", "sc2": "SC2-PCR"}[s["estimator"]]
     how = (name + " + point-to-plane ICP at " + ", ".join(f"{d:g}" for d in s["icp_distances"]) + " m"
            if s["refine"] == "icp" else name + " only, not refined (--no-refine)")

@@ -16,6 +16,7 @@ from typing import List, Optional
 import yaml
 
 from kpconv.config import NEIGHBOR_BACKENDS
+from rgm_scene.rotation_groups import GROUP_ORDERS
 from kpconv.config import KPFCNConfig as BackboneConfig
 
 
@@ -108,6 +109,15 @@ class MatchingConfig:
     # published protocol does. The open3d backend keeps its own 0.999 criterion either way.
     ransac_confidence: float = 1.0
     test_time_iterations: int = 2
+    # Beyond the paper: 1 (off) | 12 | 24 | 60. Pass 1 runs once per element of that rotation group
+    # (src turned about its centroid) and keeps the one whose estimate has the most RANSAC inliers,
+    # for a model that registers only roughly aligned orientations (rgm_scene.rotation_groups).
+    # The later test-time passes then follow each of the rotation_beam best hypotheses, and the best
+    # chain's kept pass stands; another hypothesis's chain replaces the identity's (src as given)
+    # only with rotation_margin times its score. A stored config without them: 1, 8 and 1.5.
+    rotation_hypotheses: int = 1
+    rotation_beam: int = 8
+    rotation_margin: float = 1.5
     # Beyond the paper: ransac | sc2, the final estimate's estimator (the test-time pre-alignment
     # always uses RANSAC, so one inference cache serves both). A stored config without it: ransac.
     estimator: str = "ransac"
@@ -239,6 +249,11 @@ class Config:
         _check(0.0 < self.matching.ransac_confidence <= 1.0, "matching.ransac_confidence",
                f"must be in (0, 1] (1 = off), got {self.matching.ransac_confidence!r}")
         _check(self.matching.test_time_iterations >= 1, "matching.test_time_iterations", "must be >= 1")
+        _check(self.matching.rotation_hypotheses in GROUP_ORDERS, "matching.rotation_hypotheses",
+               f"must be one of {', '.join(map(str, GROUP_ORDERS))} (1 = off), got {self.matching.rotation_hypotheses!r}")
+        _check(self.matching.rotation_beam >= 1, "matching.rotation_beam", "must be >= 1")
+        _check(math.isfinite(self.matching.rotation_margin) and self.matching.rotation_margin >= 1.0,
+               "matching.rotation_margin", f"must be >= 1 (1: the best chain), got {self.matching.rotation_margin!r}")
         _check(self.matching.refine in REFINEMENTS, "matching.refine",
                f"must be one of {', '.join(REFINEMENTS)}, got {self.matching.refine!r}")
         d = self.matching.icp_distance_voxels

@@ -117,6 +117,14 @@ def apply_transform(points, T) -> np.ndarray:
     return out.astype(pts.dtype if np.issubdtype(pts.dtype, np.floating) else np.float64)
 
 
+def about_point(R: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(4, 4) float64 rigid motion x -> R (x - c) + c: R (3, 3) turning about c (3,) metres."""
+    M = np.eye(4)
+    M[:3, :3] = R
+    M[:3, 3] = np.asarray(c, np.float64) - R @ np.asarray(c, np.float64)
+    return M
+
+
 def inverse_transform(T) -> np.ndarray:
     """Inverse of a (4, 4) transform (exact matrix inverse: stored gt rotations are not exactly
     orthonormal, and the official evaluation inverts them as matrices)."""

@@ -26,9 +26,10 @@ import torch
 
 from rgm_scene.config import ESTIMATORS, REFINEMENTS, Config, MatchingConfig, check_tau
 from rgm_scene.estimators import count_inliers, ransac
-from rgm_scene.geometry import apply_transform, check_cloud, voxelize
+from rgm_scene.geometry import about_point, apply_transform, check_cloud, voxelize
 from rgm_scene.matching import soft2hard
 from rgm_scene.refine import refine_transform
+from rgm_scene.rotation_groups import rotation_group
 
 CACHE_FLOOR = 1e-5          # soft-matrix entries below this are cached as exactly 0
 
@@ -267,6 +268,23 @@ def _pass1_sides(model, src, tgt, cfg: Config, device, superpoints, keys):
                  for x, key in zip((src, tgt), keys))
 
 
+def beam_order(scores, beam: int) -> list:
+    """The hypotheses (indices into pass 1's ``scores``, the identity 0) whose chains the later
+    passes follow: the ``beam`` best (a tie: the earlier, the identity first), then the identity
+    if it is not among them."""
+    order = sorted(range(len(scores)), key=lambda h: (-scores[h], h))[:beam]
+    return order + ([] if 0 in order else [0])
+
+
+def pick_chain(beams: list, chain_scores: dict, margin: float) -> int:
+    """The chain that stands: the best-scoring of ``beams`` (a tie: the earlier in beam order),
+    unless it is not the identity's and scores under ``margin`` times the identity's. The input
+    orientation is trusted until clearly beaten: at low overlap a wrong turn often scores close to
+    the right one (docs/rotation_search.md)."""
+    best = max(beams, key=lambda h: (chain_scores[h], -beams.index(h)))
+    return 0 if best != 0 and chain_scores[best] < margin * chain_scores[0] else best
+
+
 @torch.no_grad()
 def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: int = 0,
           batch=None, superpoints=None, keys=(None, None)) -> PairOutput:
@@ -284,6 +302,13 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     pass would run on the same pre-alignment again), as does a kept pass with fewer than 3 hard
     matches (no estimate to pre-align with). With one iteration no estimate is made.
 
+    Rotation hypotheses (``matching.rotation_hypotheses`` K > 1, beyond the paper): pass 1 runs K
+    times, on src turned about its centroid by each element of the rotation group of order K
+    (tgt's backbone runs once), each scored as above. The later passes then run as chains, one from
+    each hypothesis of :func:`beam_order` (the ``rotation_beam`` best and the identity), each with
+    its own guard, and :func:`pick_chain` chooses the chain whose kept pass is returned (its T_init
+    the hypothesis's turn for a kept pass 1). passes / pass_kept are that chain's.
+
     ``batch``: pass 1's PairBatch of (src, tgt) if it is already built (the benchmark's loader
     builds it beside the network); later passes always build theirs here, on ``device``, since
     they depend on the estimate before them. ``superpoints``: a fragment_cache.SuperpointCache;
@@ -298,42 +323,61 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     model.eval()
     m = cfg.matching
     iters = m.test_time_iterations
-    T_acc = np.eye(4)
-    kept, kept_score, pass_kept = None, -1, 1
-    t_net = t_pre = 0.0
+    # pass 1's starting poses: src turned about its centroid by each element of the rotation group
+    # (matching.rotation_hypotheses; the identity first, so that alone it is the plain pass 1)
+    centre = np.asarray(src, np.float64).mean(axis=0)
+    starts = [about_point(R, centre) for R in rotation_group(m.rotation_hypotheses)]
+    scored = iters > 1 or len(starts) > 1   # a guard or a hypothesis choice needs each pass's estimate
+    clock = {"network": 0.0, "prealign": 0.0}
     tgt_side = None
-    for it in range(iters):
-        # a later pass moves src only: tgt's superpoints are pass 1's
-        more = {} if it == 0 or tgt_side is None else {"tgt_side": tgt_side}
+
+    def run(T_start: np.ndarray, first: bool):
+        """One pass on src moved by T_start: (PairOutput, score, estimate T or None); without
+        ``scored`` no estimate is made (score -1, T None)."""
+        nonlocal tgt_side
+        # a later pass or hypothesis moves src only: tgt's superpoints are the first pass's
+        more = {"tgt_side": tgt_side} if tgt_side is not None else {}
         t_sides = 0.0   # pass 1's cached or per-cloud backbone counts as network time
-        if it == 0 and superpoints is not None:
+        if first and superpoints is not None:
             t0 = time.perf_counter()
             more = dict(zip(("src_side", "tgt_side"), _pass1_sides(model, src, tgt, cfg, device, superpoints, keys)))
             t_sides = time.perf_counter() - t0
-        pair = network_pass(model, apply_transform(src, T_acc), tgt, cfg, device, batch=batch if it == 0 else None,
+        pair = network_pass(model, apply_transform(src, T_start), tgt, cfg, device, batch=batch if first else None,
                             **more)
         pair.t_network += t_sides
         tgt_side = pair.tgt_side
-        t_net += pair.t_network
-        pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_acc))
-        pair.T_init = T_acc
-        if iters == 1:
-            kept = pair
-            break
+        clock["network"] += pair.t_network
+        pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_start))
+        pair.T_init = T_start
+        if not scored:
+            return pair, -1, None
         t0 = time.perf_counter()
         corr = match(pair, m)
         T = estimate(corr, m, seed, device=device, estimator="ransac")
         pair.estimate = PassEstimate(T, corr.src_idx.astype(np.int64), corr.tgt_idx.astype(np.int64), int(seed),
                                      _device_type(device))
         score = count_inliers(corr.src, corr.tgt, T, m.ransac_distance)
-        t_pre += time.perf_counter() - t0
-        if kept is not None and score < kept_score:
-            break
-        kept, kept_score, pass_kept = pair, score, it + 1
-        if T is None:
-            break
-        T_acc = T
-    kept.passes, kept.pass_kept, kept.t_network, kept.t_prealign = it + 1, pass_kept, t_net, t_pre
+        clock["prealign"] += time.perf_counter() - t0
+        return pair, score, T
+
+    firsts = [run(T, h == 0) for h, T in enumerate(starts)]
+    beams = beam_order([f[1] for f in firsts], m.rotation_beam)
+    chains = {}
+    for h in beams:
+        pair, score, T = firsts[h]
+        chain_kept, chain_score, pass_kept, it = pair, score, 1, 0
+        for it in range(1, iters):
+            if T is None:   # fewer than 3 hard matches: no estimate to pre-align with
+                it -= 1
+                break
+            pair, score, T_next = run(T, False)
+            if score < chain_score:   # rejected: a further pass would repeat this one
+                break
+            chain_kept, chain_score, pass_kept, T = pair, score, it + 1, T_next
+        chain_kept.passes, chain_kept.pass_kept = it + 1, pass_kept
+        chains[h] = (chain_kept, chain_score)
+    kept = chains[pick_chain(beams, {h: c[1] for h, c in chains.items()}, m.rotation_margin)][0]
+    kept.t_network, kept.t_prealign = clock["network"], clock["prealign"]
     kept.tgt_side = None   # tensors the callers do not need (and a loader must not pickle)
     return kept
 

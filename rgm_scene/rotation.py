@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
+from rgm_scene.geometry import about_point
 
 PairId = Tuple[str, int, int]   # (scene, i, j)
 
@@ -45,14 +46,6 @@ def pair_rotation(seed: int, scene: str, i: int, j: int) -> np.ndarray:
     check_rotate_seed(seed)
     digest = hashlib.sha256(f"rotate/{int(seed)}/{scene}/{int(i)}/{int(j)}".encode()).digest()
     return Rotation.random(random_state=np.random.default_rng(int.from_bytes(digest[:8], "little"))).as_matrix()
-
-
-def about_point(R: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """(4, 4) float64 rigid motion x -> R (x - c) + c: R (3, 3) turning about c (3,) metres."""
-    M = np.eye(4)
-    M[:3, :3] = R
-    M[:3, 3] = np.asarray(c, np.float64) - R @ np.asarray(c, np.float64)
-    return M
 
 
 def fragment_centroids(fragments_root, records: Sequence[PairRecord]) -> Dict[Tuple[str, int], np.ndarray]:

@@ -38,6 +38,7 @@ from rgm_scene.outputs import output_lock
 from rgm_scene.protocol import method_estimator, method_label, split_method
 from rgm_scene.report import SUMMARY_VERSION, summarise, timing_summary, write_est_logs, write_outputs
 from rgm_scene.rotation import check_rotate_seed, rotated_records, target_motions, write_rotated_benchmark
+from rgm_scene.rotation_groups import GROUP_ORDERS
 
 _log = logging.getLogger("rgm_scene.benchmark")
 Folder = Union[str, PathLike]
@@ -47,11 +48,12 @@ RESULTS_VERSION = 3   # bump with any code change that alters a per-pair number:
 # (results.json's summary layout has its own report.SUMMARY_VERSION: summaries are never reused)
 REFINE_KEYS = ("refine", "icp_distance_voxels", "icp_max_iteration")   # matching keys only a refined method uses
 ESTIMATOR_KEYS = ("estimator", "sc2")   # matching keys only the final estimate of an sc2 method uses
+ROTATION_KEYS = ("rotation_hypotheses", "rotation_beam", "rotation_margin")   # matching keys of the rotation search
 
 
 def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = None) -> dict:
     """Everything the cached network outputs depend on besides the data: with test-time iterations
-    the pre-alignment's Soft2Hard and RANSAC settings too; the --rotate seed when there is one
+    or rotation hypotheses (recorded only above 1) the pre-alignment's Soft2Hard and RANSAC settings too; the --rotate seed when there is one
     (absent otherwise, so the caches of unrotated runs made before --rotate existed stay valid)."""
     m = cfg.matching
     ident = {"cache_format": CACHE_FORMAT, "results_version": RESULTS_VERSION,
@@ -59,21 +61,27 @@ def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = 
              "voxel_size": cfg.data.voxel_size}
     if rotate is not None:
         ident["rotate"] = int(rotate)
-    if m.test_time_iterations > 1:
+    if m.rotation_hypotheses > 1:
+        ident.update({k: getattr(m, k) for k in ROTATION_KEYS})
+    if m.test_time_iterations > 1 or m.rotation_hypotheses > 1:
         # the refinement acts after the cache, so rgm and rgm+icp share one
         # the pre-alignment always uses RANSAC, so ransac and sc2 share one too
         pre = {k: v for k, v in _matching_identity(m).items()
-               if k not in ("num_corr", "test_time_iterations") + REFINE_KEYS + ESTIMATOR_KEYS}
+               if k not in ("num_corr", "test_time_iterations") + ROTATION_KEYS + REFINE_KEYS + ESTIMATOR_KEYS}
         ident["pre_alignment"] = pre
     return ident
 
 
 def _matching_identity(m) -> dict:
     """The matching section as identities record it: ransac_confidence only when adaptive (below
-    1), so caches and rows made before the key existed, which scored every hypothesis, stay valid."""
+    1), so caches and rows made before the key existed, which scored every hypothesis, stay valid;
+    the rotation search's keys only when it runs (above 1 hypothesis)."""
     d = dataclasses.asdict(m)
     if d.get("ransac_confidence") == 1.0:
         del d["ransac_confidence"]
+    if d.get("rotation_hypotheses") == 1:   # likewise: rows made before the search existed
+        for k in ROTATION_KEYS:
+            d.pop(k, None)
     return d
 
 
@@ -190,7 +198,9 @@ class BenchmarkRequest:
     ('ransac' | 'sc2'; None: the method label's if it names one, else the effective config's
     matching.estimator) makes the final estimate; it joins the label (rgm-sc2, ...), so its rows and
     results never mix with RANSAC's, while the inference cache is shared (the pre-alignment always
-    uses RANSAC). ``fragment_cache_mb``: each loader process's LRU of voxelised fragments
+    uses RANSAC). ``rotation_hypotheses`` (None: the effective config's matching.rotation_hypotheses)
+    runs pass 1 once per element of that rotation group (rgm_scene.rotation_groups); it is part of
+    the cache's and the rows' identity. ``fragment_cache_mb``: each loader process's LRU of voxelised fragments
     (rgm_scene.fragment_cache; 0: off); results do not depend on it. A checkpoint that records the
     scenes it was trained on (``trained_scenes``) is refused on a benchmark holding any of them
     unless ``allow_seen_scenes``; then results.json lists them under ``scored_on_trained_scenes``.
@@ -216,6 +226,7 @@ class BenchmarkRequest:
     estimator: Optional[str] = None
     fragment_cache_mb: float = DEFAULT_MB
     allow_seen_scenes: bool = False
+    rotation_hypotheses: Optional[int] = None
 
     @property
     def benchmark_dir(self) -> Path:
@@ -241,6 +252,12 @@ class BenchmarkRequest:
             method_label(self.method, self.estimator)  # a label naming another estimator
         if self.tau is not None:
             check_tau(self.tau)
+        if self.rotation_hypotheses is not None:
+            if self.rotation_hypotheses not in GROUP_ORDERS:
+                raise ValueError(f"rotation_hypotheses must be one of {', '.join(map(str, GROUP_ORDERS))} "
+                                 f"(1 = off), got {self.rotation_hypotheses!r}")
+            if not self.rgm:
+                raise ValueError(f"rotation_hypotheses: method {self.method} runs no network")
         num_corr, max_pairs, num_workers = self.num_corr, self.max_pairs, self.num_workers
         if num_corr is not None and (len(num_corr) == 0 or any(int(k) != k or k < 1 for k in num_corr)):
             raise ValueError(f"num_corr must be positive integers, got {list(num_corr)!r}")
@@ -302,6 +319,9 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
         rank, world = runtime.dist_info()
         model, cfg_ckpt, dev = model_from_checkpoint(ckpt, dev, req.checkpoint)
         cfg = with_num_workers(with_settings_of(cfg_ckpt, req.cfg), req.num_workers)
+        if req.rotation_hypotheses is not None:
+            cfg = dataclasses.replace(cfg, matching=dataclasses.replace(
+                cfg.matching, rotation_hypotheses=int(req.rotation_hypotheses)))
         tau = cfg.matching.tau if tau is None else float(tau)
         num_corr = list(cfg.matching.num_corr if num_corr is None else num_corr)
     else:

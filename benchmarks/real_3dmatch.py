@@ -16,7 +16,8 @@ it runs, per split, each method on the original pairs and on the rotated ones (`
 RGM (``--checkpoint``, default the shipped one, at ``--num-corr``) and FPFH at each
 ``--fpfh-voxels`` (0.025 m: the literature's setting and ``--method fpfh``'s default, the
 dataclass's data.voxel_size; 0.05 m: the shipped config's data.voxel_size), each with every final
-estimator of ``--estimators`` (RANSAC, SC2-PCR). ``--every N`` keeps
+estimator of ``--estimators`` (RANSAC, SC2-PCR); RGM also with each ``--rotation-hypotheses`` count
+(pass 1 once per element of that rotation group, beyond the paper). ``--every N`` keeps
 every Nth pair of each scene (gt.log order), written as a benchmark-list folder under
 ``<out>/lists``; ``--max-pairs`` cuts each split further (smoke runs). Each row is an ordinary
 rgm-benchmark out folder ``<out>/<split>/<row>/`` (its cache, pairs.jsonl, results.*, est_traj/),
@@ -41,6 +42,7 @@ from rgm_scene.data.gt_files import read_gt_log
 from rgm_scene.data.threedmatch import FRAGMENT_EXTENSIONS, list_scenes, load_benchmark
 from rgm_scene.paths import default_checkpoint
 from rgm_scene.report import _cm, _deg, _pct, interval_note, pct_ci
+from rgm_scene.rotation_groups import GROUP_ORDERS
 
 SPLITS = ("3DMatch", "3DLoMatch")
 # scene: (fragments, 3DMatch pairs, 3DLoMatch pairs) of the official test set (gt.log files of
@@ -147,11 +149,13 @@ class Row:
     voxel: Optional[float]       # fpfh's data.voxel_size (RGM: its checkpoint's)
     rotate: Optional[int]        # --rotate seed, None = original pairs
     estimator: str = "ransac"    # the final estimate's: ransac | sc2 (shares the ransac row's folder and cache)
+    hypotheses: int = 1          # RGM's matching.rotation_hypotheses (1: none, the paper's pipeline)
 
     @property
     def label(self) -> str:
         """The row's rgm-benchmark out folder (an sc2 row writes into its <method>-sc2/ inside it)."""
         name = self.method if self.voxel is None else f"{self.method}_voxel{self.voxel:g}"
+        name += "" if self.hypotheses == 1 else f"_hyp{self.hypotheses}"
         return name if self.rotate is None else f"{name}_rotate{self.rotate}"
 
     @property
@@ -159,20 +163,22 @@ class Row:
         est = ESTIMATOR_TITLES[self.estimator]
         name = (("RGM" if self.estimator == "ransac" else f"RGM + {est}") if self.method == "rgm"
                 else f"FPFH + {est}, voxel {self.voxel:g} m")
+        name += "" if self.hypotheses == 1 else f", {self.hypotheses} rotation hypotheses"
         return name + ("" if self.rotate is None else f", rotated (--rotate {self.rotate})")
 
 
 ESTIMATOR_TITLES = {"ransac": "RANSAC", "sc2": "SC2-PCR"}   # a title for each of config.ESTIMATORS
 
 
-def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",)) -> List[Row]:
+def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",), hypotheses=(1,)) -> List[Row]:
     rows = []
     for split in splits:
         for method in methods:
             for voxel in ([None] if method == "rgm" else voxels):
-                for o in orientations:
-                    for est in estimators:
-                        rows.append(Row(split, method, voxel, None if o == "original" else seed, est))
+                for k in (hypotheses if method == "rgm" else (1,)):
+                    for o in orientations:
+                        for est in estimators:
+                            rows.append(Row(split, method, voxel, None if o == "original" else seed, est, k))
     return rows
 
 
@@ -188,7 +194,8 @@ def run_row(row: Row, bench: Path, frags: Path, out: Path, a) -> dict:
         row.split, None, out / row.split / row.label, method=row.method, checkpoint=a.checkpoint,
         num_corr=[a.num_corr] if row.method == "rgm" else None, device=a.device, cfg=cfg,
         max_pairs=a.max_pairs, progress=not a.no_progress, benchmark_root=bench,
-        fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate, estimator=row.estimator))
+        fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate, estimator=row.estimator,
+        rotation_hypotheses=row.hypotheses if row.method == "rgm" else None))
 
 
 def _summary(results: dict) -> dict:
@@ -279,6 +286,9 @@ def parser() -> argparse.ArgumentParser:
                     help="final estimators per method (default ransac; sc2: SC2-PCR, docs/estimators.md). "
                          "An RGM sc2 row reuses the ransac row's inference cache")
     ap.add_argument("--rotate", type=int, default=0, metavar="SEED", help="the rotated rows' --rotate seed")
+    ap.add_argument("--rotation-hypotheses", nargs="+", type=int, choices=GROUP_ORDERS, default=[1], metavar="K",
+                    help="RGM rows with each count of pass-1 rotation hypotheses (rgm-benchmark "
+                         "--rotation-hypotheses; 1: none, the paper's pipeline)")
     ap.add_argument("--checkpoint", default=str(default_checkpoint()))
     ap.add_argument("--num-corr", type=positive_int, default=RGM_NUM_CORR, help="RGM's top-k")
     ap.add_argument("--every", type=positive_int, default=1, help="every Nth pair of each scene (1: all)")
@@ -306,7 +316,8 @@ def main(argv=None) -> int:
         return 1
     a.out.mkdir(parents=True, exist_ok=True)
     done = []
-    for row in plan_rows(a.splits, a.methods, a.fpfh_voxels, a.orientations, a.rotate, a.estimators):
+    for row in plan_rows(a.splits, a.methods, a.fpfh_voxels, a.orientations, a.rotate, a.estimators,
+                         a.rotation_hypotheses):
         lists = subset_lists(bench, row.split, a.every, a.out)
         print(f"[real_3dmatch] {row.split}: {row.title} -> {a.out / row.split / row.label}", file=sys.stderr)
         done.append((row, run_row(row, lists, frags, a.out, a)))

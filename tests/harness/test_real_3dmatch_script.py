@@ -100,3 +100,21 @@ def test_sc2_rows_beside_ransac_share_the_folder_and_cache(tiny_root, script, ti
     assert by[("rgm", "sc2")]["stats"]["network_calls"] == 0   # the ransac row's inference cache
     assert (out / "3DMatch" / "rgm" / "rgm-sc2" / "results.json").is_file()
     assert (out / "3DMatch" / "fpfh_voxel0.1" / "fpfh-sc2" / "results.json").is_file()
+
+
+def test_rotation_hypotheses_rows_get_their_own_folder_and_identity(tiny_root, script, tiny_setup, tmp_path, capsys):
+    _, ckpt, _ = tiny_setup
+    out = tmp_path / "out"
+    rc = script.main(["--benchmark-root", str(tiny_root), "--fragments-root", str(tiny_root), "--out", str(out),
+                      "--checkpoint", str(ckpt), "--splits", "3DMatch", "--max-pairs", "2", "--methods", "rgm",
+                      "--orientations", "original", "--rotation-hypotheses", "1", "12", "--num-corr", "100",
+                      "--no-progress"])
+    assert rc == 0
+    titles = [ln.split(" | ")[2] for ln in capsys.readouterr().out.splitlines() if ln.startswith("| 3DMatch |")]
+    assert titles == ["RGM", "RGM, 12 rotation hypotheses"]
+    stored = json.loads((out / "real_3dmatch.json").read_text())
+    by = {d["label"]: d["results"] for d in stored}
+    assert set(by) == {"rgm", "rgm_hyp12"}
+    assert by["rgm_hyp12"]["identity"]["matching"]["rotation_hypotheses"] == 12
+    assert "rotation_hypotheses" not in by["rgm"]["identity"]["matching"]
+    assert (out / "3DMatch" / "rgm_hyp12" / "results.json").is_file()

@@ -38,9 +38,20 @@ def _with_matching(cfg, **changes):
 
 
 def _cli(*args, cwd=None):
+    return _clis([args], cwd=cwd)[0]
+
+
+def _clis(calls, cwd=None):
+    """Each call's ``python -m rgm_scene.cli ARGS`` as a CompletedProcess, the processes started
+    together: most of each one's time is the imports, so two cores run them about twice as fast."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "rgm_scene.cli", *args], capture_output=True, text=True,
-                          env=env, cwd=cwd, timeout=600)
+    procs = [subprocess.Popen([sys.executable, "-m", "rgm_scene.cli", *args], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env, cwd=cwd) for args in calls]
+    done = []
+    for args, proc in zip(calls, procs):
+        out, err = proc.communicate(timeout=600)
+        done.append(subprocess.CompletedProcess(proc.args, proc.returncode, out, err))
+    return done
 
 
 def _one_line_error(proc, code, *words):
@@ -256,16 +267,18 @@ def test_commands_fail_in_one_line(setup, tmp_path):
     root, ckpt, _ = setup
     bad = tmp_path / "bad.yaml"
     bad.write_text(tiny_config_file(tmp_path, root).read_text().replace("backbone:", "backbone:\n  nonsense: 1", 1))
-    _one_line_error(_cli("train", "--config", str(bad)), 1, "nonsense")
-    _one_line_error(_cli("train", "--config", str(tmp_path / "missing.yaml")), 1, "not found")
-    _one_line_error(_cli("train", "--config", str(bad), "--max-steps", "0"), 2, "--max-steps")
-    _one_line_error(_cli("benchmark", "--split", SPLIT, "--data-root", str(root), "--checkpoint", str(ckpt),
-                         "--config", str(bad), "--out", str(tmp_path / "o")), 1, "nonsense")
-    _one_line_error(_cli("benchmark", "--split", SPLIT, "--data-root", str(tmp_path / "nowhere"),
-                         "--out", str(tmp_path / "o")), 2, "nowhere")
     src = root / "synth-test-000" / "cloud_bin_1.npy"
-    _one_line_error(_cli("register", str(src), str(src), "--checkpoint", str(ckpt), "--out", str(tmp_path / "r"),
-                         "--num-corr", "0"), 2, "--num-corr")
+    cases = [(("train", "--config", str(bad)), 1, "nonsense"),
+             (("train", "--config", str(tmp_path / "missing.yaml")), 1, "not found"),
+             (("train", "--config", str(bad), "--max-steps", "0"), 2, "--max-steps"),
+             (("benchmark", "--split", SPLIT, "--data-root", str(root), "--checkpoint", str(ckpt),
+               "--config", str(bad), "--out", str(tmp_path / "o")), 1, "nonsense"),
+             (("benchmark", "--split", SPLIT, "--data-root", str(tmp_path / "nowhere"),
+               "--out", str(tmp_path / "o")), 2, "nowhere"),
+             (("register", str(src), str(src), "--checkpoint", str(ckpt), "--out", str(tmp_path / "r"),
+               "--num-corr", "0"), 2, "--num-corr")]
+    for proc, (_, code, word) in zip(_clis([c[0] for c in cases]), cases):
+        _one_line_error(proc, code, word)
     assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists()
 
 

@@ -364,17 +364,16 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     beams = beam_order([f[1] for f in firsts], m.rotation_beam)
     chains = {}
     for h in beams:
-        pair, score, T = firsts[h]
-        chain_kept, chain_score, pass_kept, it = pair, score, 1, 0
-        for it in range(1, iters):
-            if T is None:   # fewer than 3 hard matches: no estimate to pre-align with
-                it -= 1
-                break
+        chain_kept, chain_score, T = firsts[h]
+        ran, pass_kept = 1, 1
+        # T None: fewer than 3 hard matches, no estimate to pre-align with
+        while ran < iters and T is not None:
             pair, score, T_next = run(T, False)
+            ran += 1
             if score < chain_score:   # rejected: a further pass would repeat this one
                 break
-            chain_kept, chain_score, pass_kept, T = pair, score, it + 1, T_next
-        chain_kept.passes, chain_kept.pass_kept = it + 1, pass_kept
+            chain_kept, chain_score, pass_kept, T = pair, score, ran, T_next
+        chain_kept.passes, chain_kept.pass_kept = ran, pass_kept
         chains[h] = (chain_kept, chain_score)
     kept = chains[pick_chain(beams, {h: c[1] for h, c in chains.items()}, m.rotation_margin)][0]
     kept.t_network, kept.t_prealign = clock["network"], clock["prealign"]

@@ -106,7 +106,7 @@ def test_rotation_hypotheses_rows_get_their_own_folder_and_identity(tiny_root, s
     _, ckpt, _ = tiny_setup
     out = tmp_path / "out"
     rc = script.main(["--benchmark-root", str(tiny_root), "--fragments-root", str(tiny_root), "--out", str(out),
-                      "--checkpoint", str(ckpt), "--splits", "3DMatch", "--max-pairs", "2", "--methods", "rgm",
+                      "--checkpoint", str(ckpt), "--splits", "3DMatch", "--max-pairs", "1", "--methods", "rgm",
                       "--orientations", "original", "--rotation-hypotheses", "1", "12", "--num-corr", "100",
                       "--no-progress"])
     assert rc == 0

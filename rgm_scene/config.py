@@ -16,8 +16,8 @@ from typing import List, Optional
 import yaml
 
 from kpconv.config import NEIGHBOR_BACKENDS
-from rgm_scene.rotation_groups import GROUP_ORDERS
 from kpconv.config import KPFCNConfig as BackboneConfig
+from rgm_scene.rotation_groups import GROUP_ORDERS
 
 
 class ConfigError(ValueError):
@@ -110,10 +110,10 @@ class MatchingConfig:
     ransac_confidence: float = 1.0
     test_time_iterations: int = 2
     # Beyond the paper: 1 (off) | 12 | 24 | 60. Pass 1 runs once per element of that rotation group
-    # (src turned about its centroid) and keeps the one whose estimate has the most RANSAC inliers,
-    # for a model that registers only roughly aligned orientations (rgm_scene.rotation_groups).
-    # The later test-time passes then follow each of the rotation_beam best hypotheses, and the best
-    # chain's kept pass stands; another hypothesis's chain replaces the identity's (src as given)
+    # (src turned about its centroid), each scored by its estimate's RANSAC inliers, for a model
+    # that registers only roughly aligned orientations (rgm_scene.rotation_groups). The later
+    # test-time passes then follow each of the rotation_beam best hypotheses and the identity, and
+    # the best chain's kept pass stands; another hypothesis's chain replaces the identity's (src as given)
     # only with rotation_margin times its score. A stored config without them: 1, 8 and 1.5.
     rotation_hypotheses: int = 1
     rotation_beam: int = 8

@@ -53,8 +53,9 @@ ROTATION_KEYS = ("rotation_hypotheses", "rotation_beam", "rotation_margin")   # 
 
 def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = None) -> dict:
     """Everything the cached network outputs depend on besides the data: with test-time iterations
-    or rotation hypotheses (recorded only above 1) the pre-alignment's Soft2Hard and RANSAC settings too; the --rotate seed when there is one
-    (absent otherwise, so the caches of unrotated runs made before --rotate existed stay valid)."""
+    or rotation hypotheses (their keys recorded only above 1) the pre-alignment's Soft2Hard and
+    RANSAC settings too; the --rotate seed when there is one (absent otherwise, so the caches of
+    unrotated runs made before --rotate existed stay valid)."""
     m = cfg.matching
     ident = {"cache_format": CACHE_FORMAT, "results_version": RESULTS_VERSION,
              "checkpoint_sha256": checkpoint_sha256, "test_time_iterations": m.test_time_iterations,
@@ -200,8 +201,8 @@ class BenchmarkRequest:
     results never mix with RANSAC's, while the inference cache is shared (the pre-alignment always
     uses RANSAC). ``rotation_hypotheses`` (None: the effective config's matching.rotation_hypotheses)
     runs pass 1 once per element of that rotation group (rgm_scene.rotation_groups); it is part of
-    the cache's and the rows' identity. ``fragment_cache_mb``: each loader process's LRU of voxelised fragments
-    (rgm_scene.fragment_cache; 0: off); results do not depend on it. A checkpoint that records the
+    the cache's and the rows' identity. ``fragment_cache_mb``: each loader process's LRU of
+    voxelised fragments (rgm_scene.fragment_cache; 0: off); results do not depend on it. A checkpoint that records the
     scenes it was trained on (``trained_scenes``) is refused on a benchmark holding any of them
     unless ``allow_seen_scenes``; then results.json lists them under ``scored_on_trained_scenes``.
     """

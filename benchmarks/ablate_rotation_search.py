@@ -27,11 +27,10 @@ import torch
 from rgm_scene.benchmark.context import load_pair
 from rgm_scene.checkpoint import load_model
 from rgm_scene.data.threedmatch import load_benchmark
-from rgm_scene.estimators import count_inliers
-from rgm_scene.geometry import about_point, apply_transform, voxelize
+from rgm_scene.geometry import about_point, voxelize
 from rgm_scene.metrics import pair_registration
 from rgm_scene.paths import default_checkpoint
-from rgm_scene.pipeline import beam_order, estimate, match, network_pass, pick_chain
+from rgm_scene.pipeline import beam_order, moved_pass, pick_chain, score_pass
 from rgm_scene.rotation import rotated_records, target_motions
 from rgm_scene.rotation_groups import GROUP_ORDERS, rotation_group
 
@@ -42,18 +41,15 @@ MARGINS = (1.0, 1.25, 1.5, 2.0, 3.0)
 def record_pair(model, cfg, rec, src, tgt, group, record_beam: int) -> dict:
     """Pass 1 per hypothesis, pass 2 from the ``record_beam`` best and the identity: {"s1", "ok1",
     "s2", "ok2"} lists (None where pass 2 did not run)."""
-    m = cfg.matching
     tgt_side = None
 
     def one_pass(T_start):
+        # as pipeline.infer runs and scores a pass (seed 0), tgt's backbone once
         nonlocal tgt_side
-        pair = network_pass(model, apply_transform(src, T_start), tgt, cfg, "cpu",
-                            **({} if tgt_side is None else {"tgt_side": tgt_side}))
+        pair = moved_pass(model, src, tgt, T_start, cfg, "cpu", **({} if tgt_side is None else {"tgt_side": tgt_side}))
         tgt_side = pair.tgt_side
-        pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_start))
-        corr = match(pair, m)
-        T = estimate(corr, m, 0, device="cpu", estimator="ransac")
-        return count_inliers(corr.src, corr.tgt, T, m.ransac_distance), T, bool(pair_registration(rec, T)[2])
+        score, T = score_pass(pair, cfg.matching, 0, "cpu")
+        return score, T, bool(pair_registration(rec, T)[2])
 
     centre = np.asarray(src, np.float64).mean(axis=0)
     first = [one_pass(about_point(R, centre)) for R in group]

@@ -268,6 +268,27 @@ def _pass1_sides(model, src, tgt, cfg: Config, device, superpoints, keys):
                  for x, key in zip((src, tgt), keys))
 
 
+def moved_pass(model, src: np.ndarray, tgt: np.ndarray, T_start: np.ndarray, cfg: Config, device, batch=None,
+               **sides) -> PairOutput:
+    """:func:`network_pass` on src (N, 3) moved by T_start (4, 4) float64: its src nodes mapped back
+    to the original src frame, its T_init T_start. ``sides``: network_pass's tgt_side / src_side."""
+    pair = network_pass(model, apply_transform(src, T_start), tgt, cfg, device, batch=batch, **sides)
+    pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_start))
+    pair.T_init = T_start
+    return pair
+
+
+def score_pass(pair: PairOutput, m: MatchingConfig, seed: int, device) -> Tuple[int, Optional[np.ndarray]]:
+    """A pass's pre-alignment and guard score (see :func:`infer`): Soft2Hard at m.tau on every hard
+    match, RANSAC (always, whatever m.estimator says) with ``seed``, stored as pair.estimate; returns
+    (matches within m.ransac_distance under it, the estimate (4, 4) or None)."""
+    corr = match(pair, m)
+    T = estimate(corr, m, seed, device=device, estimator="ransac")
+    pair.estimate = PassEstimate(T, corr.src_idx.astype(np.int64), corr.tgt_idx.astype(np.int64), int(seed),
+                                 _device_type(device))
+    return count_inliers(corr.src, corr.tgt, T, m.ransac_distance), T
+
+
 def beam_order(scores, beam: int) -> list:
     """The hypotheses (indices into pass 1's ``scores``, the identity 0) whose chains the later
     passes follow: the ``beam`` best (a tie: the earlier, the identity first), then the identity
@@ -342,21 +363,14 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
             t0 = time.perf_counter()
             more = dict(zip(("src_side", "tgt_side"), _pass1_sides(model, src, tgt, cfg, device, superpoints, keys)))
             t_sides = time.perf_counter() - t0
-        pair = network_pass(model, apply_transform(src, T_start), tgt, cfg, device, batch=batch if first else None,
-                            **more)
+        pair = moved_pass(model, src, tgt, T_start, cfg, device, batch=batch if first else None, **more)
         pair.t_network += t_sides
         tgt_side = pair.tgt_side
         clock["network"] += pair.t_network
-        pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_start))
-        pair.T_init = T_start
         if not scored:
             return pair, -1, None
         t0 = time.perf_counter()
-        corr = match(pair, m)
-        T = estimate(corr, m, seed, device=device, estimator="ransac")
-        pair.estimate = PassEstimate(T, corr.src_idx.astype(np.int64), corr.tgt_idx.astype(np.int64), int(seed),
-                                     _device_type(device))
-        score = count_inliers(corr.src, corr.tgt, T, m.ransac_distance)
+        score, T = score_pass(pair, m, seed, device)
         clock["prealign"] += time.perf_counter() - t0
         return pair, score, T
 

@@ -163,6 +163,15 @@ def train_main(argv=None):
 # rgm-benchmark
 # ---------------------------------------------------------------------------------------------
 
+def add_rotation_hypotheses(p: argparse.ArgumentParser) -> None:
+    """rgm-benchmark's and rgm-register's --rotation-hypotheses (matching.rotation_hypotheses)."""
+    p.add_argument("--rotation-hypotheses", type=int, choices=GROUP_ORDERS, default=None, metavar="K",
+                   help="beyond the paper, for scans turned beyond the model's training augmentation: run "
+                        "pass 1 once per element of the rotation group of order K "
+                        f"({', '.join(map(str, GROUP_ORDERS))}; 1 = off), pass 2 from the best, src as given "
+                        "kept unless clearly beaten (docs/rotation_search.md; default: the checkpoint config's, 1)")
+
+
 def benchmark_parser() -> Parser:
     p = Parser(prog="rgm-benchmark",
                description="Run a registration benchmark split and write results.{json,csv,md}.")
@@ -212,10 +221,7 @@ def benchmark_parser() -> Parser:
     p.add_argument("--allow-seen-scenes", action="store_true",
                    help="score a checkpoint on scenes it was trained on (refused otherwise; results.json "
                         "lists them under scored_on_trained_scenes)")
-    p.add_argument("--rotation-hypotheses", type=int, choices=GROUP_ORDERS, default=None, metavar="K",
-                   help="beyond the paper: run pass 1 once per element of the rotation group of order K "
-                        f"({', '.join(map(str, GROUP_ORDERS))}; 1 = off) and keep the best by RANSAC inliers, "
-                        "for pairs turned beyond the model's training augmentation (default: config, 1)")
+    add_rotation_hypotheses(p)
     p.add_argument("--replace-stale-cache", action="store_true",
                    help="remove a cache in --out made by another checkpoint or network setting "
                         "(and its per-pair results) instead of stopping with an error")
@@ -313,10 +319,7 @@ def register_main(argv=None):
                    help="RANSAC estimate only, without the point-to-plane ICP refinement")
     p.add_argument("--estimator", default=None, choices=tuple(ESTIMATOR_SUFFIX),
                    help="ransac | sc2 (SC2-PCR); default: the checkpoint config's matching.estimator (ransac)")
-    p.add_argument("--rotation-hypotheses", type=int, choices=GROUP_ORDERS, default=None, metavar="K",
-                   help="run pass 1 once per element of the rotation group of order K "
-                        f"({', '.join(map(str, GROUP_ORDERS))}; 1 = off) and keep the best by RANSAC inliers: "
-                        "for scans turned far from each other (default: the checkpoint config's, 1)")
+    add_rotation_hypotheses(p)
     p.add_argument("--max-superpoints", type=positive_int, default=None,
                    help="stop before the network above this many superpoints per cloud (default: the "
                         "config's data.max_superpoints, 3000; a real 3DMatch fragment gives 90-455)")

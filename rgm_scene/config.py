@@ -425,6 +425,11 @@ def parse_overrides(items) -> dict:
     return out
 
 
+def with_matching(cfg: Config, **changes) -> Config:
+    """``cfg`` with the matching settings ``changes`` (keyword = MatchingConfig field) replaced."""
+    return dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, **changes))
+
+
 def load_config(path, overrides: Optional[dict] = None, rgm: bool = True) -> Config:
     """Read a YAML file into a validated :class:`Config`; every section and key must be present.
     ``overrides`` ({section: {key: value}}, nested for nested sections) replace the file's values.

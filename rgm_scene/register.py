@@ -12,12 +12,13 @@ from typing import Optional
 import numpy as np
 
 from rgm_scene.checkpoint import load_model
+from rgm_scene.config import with_matching
 from rgm_scene.confidence import RULE, evidence
 from rgm_scene.data.threedmatch import load_fragment
 from rgm_scene.geometry import apply_transform
 from rgm_scene.outputs import OutputSet, out_dir_problem, output_lock
 from rgm_scene.pipeline import register, scan_warnings
-from rgm_scene.rotation_groups import GROUP_ORDERS
+from rgm_scene.rotation_groups import check_group_order
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +46,8 @@ def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=N
     ``status`` "complete") only for a finished run; an input is never written over."""
     if num_corr is not None and not (isinstance(num_corr, int) and num_corr >= 3):
         raise ValueError(f"--num-corr must be an integer >= 3 (RANSAC needs 3 correspondences), got {num_corr!r}")
-    if rotation_hypotheses is not None and rotation_hypotheses not in GROUP_ORDERS:
-        raise ValueError(f"--rotation-hypotheses must be one of {', '.join(map(str, GROUP_ORDERS))}, "
-                         f"got {rotation_hypotheses!r}")
+    if rotation_hypotheses is not None:
+        check_group_order(rotation_hypotheses, "--rotation-hypotheses")
     problem = out_dir_problem(str(out_dir))
     if problem:
         raise ValueError(f"--out: {problem}")
@@ -85,8 +85,7 @@ def _register_locked(outputs: OutputSet, src_path, tgt_path, checkpoint, device,
         if max_superpoints is not None:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, max_superpoints=int(max_superpoints)))
         if rotation_hypotheses is not None:
-            cfg = dataclasses.replace(cfg, matching=dataclasses.replace(
-                cfg.matching, rotation_hypotheses=int(rotation_hypotheses)))
+            cfg = with_matching(cfg, rotation_hypotheses=int(rotation_hypotheses))
         # float64: the pipeline centres each cloud before the float32 network sees it
         src_full = load_fragment(src_path, dtype=np.float64)
         tgt_full = load_fragment(tgt_path, dtype=np.float64)

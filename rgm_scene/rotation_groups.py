@@ -65,6 +65,12 @@ def _group(order: int) -> np.ndarray:
     return g
 
 
+def check_group_order(order, name: str) -> None:
+    """ValueError naming ``name`` unless ``order`` is one of GROUP_ORDERS."""
+    if order not in GROUP_ORDERS:
+        raise ValueError(f"{name} must be one of {', '.join(map(str, GROUP_ORDERS))} (1 = off), got {order!r}")
+
+
 def rotation_group(order: int) -> np.ndarray:
     """The rotation group of ``order`` (GROUP_ORDERS) as (order, 3, 3) float64, the identity first."""
     if order not in GROUP_ORDERS:

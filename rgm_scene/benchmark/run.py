@@ -32,13 +32,13 @@ from typing import Callable, Optional, Sequence, Union
 from rgm_scene import confidence, runtime
 from rgm_scene.benchmark.context import BenchmarkRun, BenchmarkStats, benchmark_records
 from rgm_scene.benchmark.rows import fpfh_rows, rgm_rows
-from rgm_scene.config import ESTIMATORS, Config, check_tau, check_voxel_tie
+from rgm_scene.config import ESTIMATORS, Config, check_tau, check_voxel_tie, with_matching
 from rgm_scene.fragment_cache import DEFAULT_MB, FragmentCache
 from rgm_scene.outputs import output_lock
 from rgm_scene.protocol import method_estimator, method_label, split_method
 from rgm_scene.report import SUMMARY_VERSION, summarise, timing_summary, write_est_logs, write_outputs
 from rgm_scene.rotation import check_rotate_seed, rotated_records, target_motions, write_rotated_benchmark
-from rgm_scene.rotation_groups import GROUP_ORDERS
+from rgm_scene.rotation_groups import check_group_order
 
 _log = logging.getLogger("rgm_scene.benchmark")
 Folder = Union[str, PathLike]
@@ -167,13 +167,13 @@ def with_num_workers(cfg: Config, num_workers: Optional[int]) -> Config:
 
 def with_estimator(cfg: Config, estimator: str) -> Config:
     """``cfg`` with matching.estimator set to ``estimator``: the method label decides, as for refine."""
-    return dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, estimator=estimator))
+    return with_matching(cfg, estimator=estimator)
 
 
 def with_refine(cfg: Config, refine: str) -> Config:
     """``cfg`` with matching.refine set to ``refine``: in the benchmark the method label decides,
     so a config's refine value can never put refined numbers under a paper label or the reverse."""
-    return dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, refine=refine))
+    return with_matching(cfg, refine=refine)
 
 
 @dataclass(frozen=True)
@@ -254,9 +254,7 @@ class BenchmarkRequest:
         if self.tau is not None:
             check_tau(self.tau)
         if self.rotation_hypotheses is not None:
-            if self.rotation_hypotheses not in GROUP_ORDERS:
-                raise ValueError(f"rotation_hypotheses must be one of {', '.join(map(str, GROUP_ORDERS))} "
-                                 f"(1 = off), got {self.rotation_hypotheses!r}")
+            check_group_order(self.rotation_hypotheses, "rotation_hypotheses")
             if not self.rgm:
                 raise ValueError(f"rotation_hypotheses: method {self.method} runs no network")
         num_corr, max_pairs, num_workers = self.num_corr, self.max_pairs, self.num_workers
@@ -321,8 +319,7 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
         model, cfg_ckpt, dev = model_from_checkpoint(ckpt, dev, req.checkpoint)
         cfg = with_num_workers(with_settings_of(cfg_ckpt, req.cfg), req.num_workers)
         if req.rotation_hypotheses is not None:
-            cfg = dataclasses.replace(cfg, matching=dataclasses.replace(
-                cfg.matching, rotation_hypotheses=int(req.rotation_hypotheses)))
+            cfg = with_matching(cfg, rotation_hypotheses=int(req.rotation_hypotheses))
         tau = cfg.matching.tau if tau is None else float(tau)
         num_corr = list(cfg.matching.num_corr if num_corr is None else num_corr)
     else:

@@ -20,6 +20,17 @@ def tiny_root(tmp_path):
     return root
 
 
+def _main(script, root, out, ckpt, *flags) -> int:
+    """real_3dmatch's main on the tiny root read in place, with RGM's tiny checkpoint."""
+    return script.main(["--benchmark-root", str(root), "--fragments-root", str(root), "--out", str(out),
+                        "--checkpoint", str(ckpt), *flags])
+
+
+def _titles(page: str) -> list:
+    """The method titles of the page's 3DMatch headline rows, in order."""
+    return [ln.split(" | ")[2] for ln in page.splitlines() if ln.startswith("| 3DMatch |")]
+
+
 @pytest.fixture
 def script(monkeypatch):
     mod = load_script("real_3dmatch")
@@ -54,9 +65,8 @@ def test_subset_lists_keep_every_nth_block_verbatim(tiny_root, script, tmp_path)
 def test_script_runs_every_row(tiny_root, script, tiny_setup, tmp_path, capsys):
     _, ckpt, _ = tiny_setup
     out = tmp_path / "out"
-    rc = script.main(["--benchmark-root", str(tiny_root), "--fragments-root", str(tiny_root), "--out", str(out),
-                      "--checkpoint", str(ckpt), "--every", "2", "--max-pairs", "4", "--fpfh-voxels", "0.1",
-                      "--rotate", "3", "--num-corr", "100", "--no-progress"])
+    rc = _main(script, tiny_root, out, ckpt, "--every", "2", "--max-pairs", "4", "--fpfh-voxels", "0.1",
+               "--rotate", "3", "--num-corr", "100", "--no-progress")
     assert rc == 0
     page = (out / "real_3dmatch.md").read_text()
     assert page == capsys.readouterr().out.rstrip("\n") + "\n"
@@ -85,14 +95,11 @@ def test_script_refuses_an_incomplete_set_before_any_work(tiny_root, script, tmp
 def test_sc2_rows_beside_ransac_share_the_folder_and_cache(tiny_root, script, tiny_setup, tmp_path, capsys):
     _, ckpt, _ = tiny_setup
     out = tmp_path / "out"
-    rc = script.main(["--benchmark-root", str(tiny_root), "--fragments-root", str(tiny_root), "--out", str(out),
-                      "--checkpoint", str(ckpt), "--splits", "3DMatch", "--max-pairs", "3", "--fpfh-voxels", "0.1",
-                      "--orientations", "original", "--estimators", "ransac", "sc2", "--num-corr", "100",
-                      "--no-progress"])
+    rc = _main(script, tiny_root, out, ckpt, "--splits", "3DMatch", "--max-pairs", "3", "--fpfh-voxels", "0.1",
+               "--orientations", "original", "--estimators", "ransac", "sc2", "--num-corr", "100",
+               "--no-progress")
     assert rc == 0
-    page = capsys.readouterr().out
-    titles = [ln.split(" | ")[2] for ln in page.splitlines() if ln.startswith("| 3DMatch |")]
-    assert titles == ["RGM", "RGM + SC2-PCR", "FPFH + RANSAC, voxel 0.1 m", "FPFH + SC2-PCR, voxel 0.1 m"]
+    assert _titles(capsys.readouterr().out) == ["RGM", "RGM + SC2-PCR", "FPFH + RANSAC, voxel 0.1 m", "FPFH + SC2-PCR, voxel 0.1 m"]
     stored = json.loads((out / "real_3dmatch.json").read_text())
     by = {(d["label"], d["row"]["estimator"]): d["results"] for d in stored}
     assert by[("rgm", "sc2")]["method"] == "rgm-sc2" and by[("fpfh_voxel0.1", "sc2")]["method"] == "fpfh-sc2"
@@ -105,13 +112,11 @@ def test_sc2_rows_beside_ransac_share_the_folder_and_cache(tiny_root, script, ti
 def test_rotation_hypotheses_rows_get_their_own_folder_and_identity(tiny_root, script, tiny_setup, tmp_path, capsys):
     _, ckpt, _ = tiny_setup
     out = tmp_path / "out"
-    rc = script.main(["--benchmark-root", str(tiny_root), "--fragments-root", str(tiny_root), "--out", str(out),
-                      "--checkpoint", str(ckpt), "--splits", "3DMatch", "--max-pairs", "1", "--methods", "rgm",
-                      "--orientations", "original", "--rotation-hypotheses", "1", "12", "--num-corr", "100",
-                      "--no-progress"])
+    rc = _main(script, tiny_root, out, ckpt, "--splits", "3DMatch", "--max-pairs", "1", "--methods", "rgm",
+               "--orientations", "original", "--rotation-hypotheses", "1", "12", "--num-corr", "100",
+               "--no-progress")
     assert rc == 0
-    titles = [ln.split(" | ")[2] for ln in capsys.readouterr().out.splitlines() if ln.startswith("| 3DMatch |")]
-    assert titles == ["RGM", "RGM, 12 rotation hypotheses"]
+    assert _titles(capsys.readouterr().out) == ["RGM", "RGM, 12 rotation hypotheses"]
     stored = json.loads((out / "real_3dmatch.json").read_text())
     by = {d["label"]: d["results"] for d in stored}
     assert set(by) == {"rgm", "rgm_hyp12"}

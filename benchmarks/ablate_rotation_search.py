@@ -30,30 +30,34 @@ from rgm_scene.data.threedmatch import load_benchmark
 from rgm_scene.geometry import about_point, voxelize
 from rgm_scene.metrics import pair_registration
 from rgm_scene.paths import default_checkpoint
-from rgm_scene.pipeline import beam_order, moved_pass, pick_chain, score_pass
+from rgm_scene.config import with_matching
+from rgm_scene.pipeline import beam_order, moved_pass, pick_chain, score_pass, start_rotations, unmoved_side
 from rgm_scene.rotation import rotated_records, target_motions
-from rgm_scene.rotation_groups import GROUP_ORDERS, rotation_group
+from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES
 
 BEAMS = (1, 4, 8)
 MARGINS = (1.0, 1.25, 1.5, 2.0, 3.0)
 
 
-def record_pair(model, cfg, rec, src, tgt, group, record_beam: int) -> dict:
-    """Pass 1 per hypothesis, pass 2 from the ``record_beam`` best and the identity: {"s1", "ok1",
-    "s2", "ok2"} lists (None where pass 2 did not run)."""
-    tgt_side = None
+def record_pair(model, cfg, rec, src, tgt, record_beam: int) -> dict:
+    """Pass 1 per hypothesis (pipeline.start_rotations under cfg.matching), pass 2 from the
+    ``record_beam`` best and the identity: {"s1", "ok1", "s2", "ok2"} lists (None where pass 2 did
+    not run)."""
+    m = cfg.matching
+    fixed_name, fixed_side = unmoved_side(m), None
 
     def one_pass(T_start):
-        # as pipeline.infer runs and scores a pass (seed 0), tgt's backbone once
-        nonlocal tgt_side
-        pair = moved_pass(model, src, tgt, T_start, cfg, "cpu", **({} if tgt_side is None else {"tgt_side": tgt_side}))
-        tgt_side = pair.tgt_side
-        score, T = score_pass(pair, cfg.matching, 0, "cpu")
+        # as pipeline.infer runs and scores a pass (seed 0), the unmoved cloud's backbone once
+        nonlocal fixed_side
+        pair = moved_pass(model, src, tgt, T_start, cfg, "cpu", move=m.moved_cloud,
+                          **({} if fixed_side is None else {fixed_name: fixed_side}))
+        fixed_side = getattr(pair, fixed_name)
+        score, T = score_pass(pair, m, 0, "cpu")
         return score, T, bool(pair_registration(rec, T)[2])
 
     centre = np.asarray(src, np.float64).mean(axis=0)
-    first = [one_pass(about_point(R, centre)) for R in group]
-    s2, ok2 = [None] * len(group), [None] * len(group)
+    first = [one_pass(about_point(R, centre)) for R in start_rotations(src, tgt, m)]
+    s2, ok2 = [None] * len(first), [None] * len(first)
     for h in beam_order([f[0] for f in first], record_beam):
         if first[h][1] is not None:
             s2[h], _, ok2[h] = one_pass(first[h][1])
@@ -96,6 +100,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--rotate", type=int, default=None, metavar="SEED", help="turn each target (rgm-benchmark --rotate)")
     ap.add_argument("--every", type=int, default=1, help="every Nth pair of the split (gt.log order)")
     ap.add_argument("--hypotheses", type=int, default=24, choices=[k for k in GROUP_ORDERS if k > 1])
+    ap.add_argument("--frame", default="none", choices=ROTATION_FRAMES,
+                    help="matching.rotation_frame: manhattan = the identity and 24 Manhattan-frame turns (needs --hypotheses 24)")
+    ap.add_argument("--moved-cloud", default="src", choices=MOVED_CLOUDS,
+                    help="matching.moved_cloud: the cloud the hypotheses and pass 2 move (tgt: src seen as given)")
     ap.add_argument("--record-beam", type=int, default=max(BEAMS), help="pass 2 from this many best (and the identity)")
     ap.add_argument("--checkpoint", default=str(default_checkpoint()))
     ap.add_argument("--out", required=True, type=Path)
@@ -107,6 +115,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.every < 1 or a.record_beam < max(BEAMS):
         ap.error(f"--every must be >= 1 and --record-beam >= {max(BEAMS)}")
+    if a.frame != "none" and a.hypotheses != 24:
+        ap.error(f"--frame {a.frame} needs --hypotheses 24, got {a.hypotheses}")
     if a.rotate is not None and a.rotate < 0:
         ap.error(f"--rotate must be a seed >= 0, got {a.rotate}")
     for flag, path in (("--benchmark-root", a.benchmark_root), ("--fragments-root", a.fragments_root),
@@ -123,19 +133,20 @@ def main(argv=None) -> int:
     torch.set_grad_enabled(False)
     model, cfg, _, _ = load_model(a.checkpoint, "cpu")
     model.eval()
-    group = rotation_group(a.hypotheses)
+    cfg = with_matching(cfg, rotation_hypotheses=a.hypotheses, rotation_frame=a.frame, moved_cloud=a.moved_cloud)
     done = []
     with open(out, "w") as fh:
         for rec in records:
             src, tgt = load_pair(a.fragments_root, rec, motions)
             src, tgt = (voxelize(x, cfg.data.voxel_size) for x in (src, tgt))
             r = {"scene": rec.scene, "i": rec.i, "j": rec.j, "counted": pair_registration(rec, None)[0] == "counted",
-                 **record_pair(model, cfg, rec, src, tgt, group, a.record_beam)}
+                 **record_pair(model, cfg, rec, src, tgt, a.record_beam)}
             fh.write(json.dumps(r) + "\n")
             fh.flush()
             done.append(r)
     page = (f"# Rotation search rules: {a.split}{'' if a.rotate is None else f', rotated (--rotate {a.rotate})'}, "
-            f"every {a.every}th val pair, {a.hypotheses} hypotheses\n\n" + table(done))
+            f"every {a.every}th val pair, {a.hypotheses} hypotheses"
+            f"{'' if a.frame == 'none' else f' ({a.frame} frames, after the identity)'}, moving {a.moved_cloud}\n\n" + table(done))
     (a.out / "rules.md").write_text(page)
     print(page)
     return 0

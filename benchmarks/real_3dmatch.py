@@ -17,7 +17,9 @@ RGM (``--checkpoint``, default the shipped one, at ``--num-corr``) and FPFH at e
 ``--fpfh-voxels`` (0.025 m: the literature's setting and ``--method fpfh``'s default, the
 dataclass's data.voxel_size; 0.05 m: the shipped config's data.voxel_size), each with every final
 estimator of ``--estimators`` (RANSAC, SC2-PCR); RGM also with each ``--rotation-hypotheses`` count
-(pass 1 once per element of that rotation group, beyond the paper). ``--every N`` keeps
+(pass 1 once per element of that rotation group, beyond the paper; ``--rotation-frame manhattan``:
+the 24-hypothesis rows take theirs from the scans' Manhattan frames; ``--moved-cloud tgt``: the
+rows with hypotheses move tgt, src seen as given). ``--every N`` keeps
 every Nth pair of each scene (gt.log order), written as a benchmark-list folder under
 ``<out>/lists``; ``--max-pairs`` cuts each split further (smoke runs). Each row is an ordinary
 rgm-benchmark out folder ``<out>/<split>/<row>/`` (its cache, pairs.jsonl, results.*, est_traj/),
@@ -42,7 +44,7 @@ from rgm_scene.data.gt_files import read_gt_log
 from rgm_scene.data.threedmatch import FRAGMENT_EXTENSIONS, list_scenes, load_benchmark
 from rgm_scene.paths import default_checkpoint
 from rgm_scene.report import _cm, _deg, _pct, interval_note, pct_ci
-from rgm_scene.rotation_groups import GROUP_ORDERS
+from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES
 
 SPLITS = ("3DMatch", "3DLoMatch")
 # scene: (fragments, 3DMatch pairs, 3DLoMatch pairs) of the official test set (gt.log files of
@@ -150,12 +152,16 @@ class Row:
     rotate: Optional[int]        # --rotate seed, None = original pairs
     estimator: str = "ransac"    # the final estimate's: ransac | sc2 (shares the ransac row's folder and cache)
     hypotheses: int = 1          # RGM's matching.rotation_hypotheses (1: none, the paper's pipeline)
+    frame: str = "none"          # RGM's matching.rotation_frame (manhattan: with 24 hypotheses only)
+    moved: str = "src"           # RGM's matching.moved_cloud (tgt: with hypotheses only, here)
 
     @property
     def label(self) -> str:
         """The row's rgm-benchmark out folder (an sc2 row writes into its <method>-sc2/ inside it)."""
         name = self.method if self.voxel is None else f"{self.method}_voxel{self.voxel:g}"
         name += "" if self.hypotheses == 1 else f"_hyp{self.hypotheses}"
+        name += "" if self.frame == "none" else f"_{self.frame}"
+        name += "" if self.moved == "src" else f"_move{self.moved}"
         return name if self.rotate is None else f"{name}_rotate{self.rotate}"
 
     @property
@@ -164,13 +170,19 @@ class Row:
         name = (("RGM" if self.estimator == "ransac" else f"RGM + {est}") if self.method == "rgm"
                 else f"FPFH + {est}, voxel {self.voxel:g} m")
         name += "" if self.hypotheses == 1 else f", {self.hypotheses} rotation hypotheses"
+        how = ([] if self.frame == "none" else [f"{self.frame.capitalize()} frames"]) + (
+            [] if self.moved == "src" else [f"moving {self.moved}"])
+        name += f" ({', '.join(how)})" if how else ""
         return name + ("" if self.rotate is None else f", rotated (--rotate {self.rotate})")
 
 
 ESTIMATOR_TITLES = {"ransac": "RANSAC", "sc2": "SC2-PCR"}   # a title for each of config.ESTIMATORS
 
 
-def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",), hypotheses=(1,)) -> List[Row]:
+def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",), hypotheses=(1,),
+              frame: str = "none", moved: str = "src") -> List[Row]:
+    """Every row to run; ``frame`` applies to the RGM rows with 24 hypotheses, ``moved`` to those
+    with more than one."""
     rows = []
     for split in splits:
         for method in methods:
@@ -178,7 +190,8 @@ def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",
                 for k in (hypotheses if method == "rgm" else (1,)):
                     for o in orientations:
                         for est in estimators:
-                            rows.append(Row(split, method, voxel, None if o == "original" else seed, est, k))
+                            rows.append(Row(split, method, voxel, None if o == "original" else seed, est, k,
+                                            frame if k == 24 else "none", moved if k > 1 else "src"))
     return rows
 
 
@@ -195,7 +208,9 @@ def run_row(row: Row, bench: Path, frags: Path, out: Path, a) -> dict:
         num_corr=[a.num_corr] if row.method == "rgm" else None, device=a.device, cfg=cfg,
         max_pairs=a.max_pairs, progress=not a.no_progress, benchmark_root=bench,
         fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate, estimator=row.estimator,
-        rotation_hypotheses=row.hypotheses if row.method == "rgm" else None))
+        rotation_hypotheses=row.hypotheses if row.method == "rgm" else None,
+        rotation_frame=row.frame if row.method == "rgm" else None,
+        moved_cloud=row.moved if row.method == "rgm" else None))
 
 
 def _summary(results: dict) -> dict:
@@ -289,6 +304,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--rotation-hypotheses", nargs="+", type=int, choices=GROUP_ORDERS, default=[1], metavar="K",
                     help="RGM rows with each count of pass-1 rotation hypotheses (rgm-benchmark "
                          "--rotation-hypotheses; 1: none, the paper's pipeline)")
+    ap.add_argument("--rotation-frame", choices=ROTATION_FRAMES, default="none",
+                    help="the 24-hypothesis rows' rgm-benchmark --rotation-frame (manhattan: hypotheses from "
+                         "the scans' Manhattan frames; needs 24 among --rotation-hypotheses)")
+    ap.add_argument("--moved-cloud", choices=MOVED_CLOUDS, default="src",
+                    help="the rows with rotation hypotheses: rgm-benchmark --moved-cloud (tgt: src seen as given)")
     ap.add_argument("--checkpoint", default=str(default_checkpoint()))
     ap.add_argument("--num-corr", type=positive_int, default=RGM_NUM_CORR, help="RGM's top-k")
     ap.add_argument("--every", type=positive_int, default=1, help="every Nth pair of each scene (1: all)")
@@ -304,6 +324,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.rotate < 0:
         ap.error(f"--rotate must be a seed >= 0, got {a.rotate}")
+    if a.rotation_frame != "none" and 24 not in a.rotation_hypotheses:
+        ap.error(f"--rotation-frame {a.rotation_frame} applies to 24 hypotheses: add 24 to --rotation-hypotheses")
+    if a.moved_cloud != "src" and max(a.rotation_hypotheses) == 1:
+        ap.error(f"--moved-cloud {a.moved_cloud} applies to the rows with rotation hypotheses: add 24 to --rotation-hypotheses")
     if any(not v > 0 for v in a.fpfh_voxels):
         ap.error("--fpfh-voxels must be positive metres")
     if "rgm" in a.methods and not Path(a.checkpoint).is_file():
@@ -317,7 +341,7 @@ def main(argv=None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     done = []
     for row in plan_rows(a.splits, a.methods, a.fpfh_voxels, a.orientations, a.rotate, a.estimators,
-                         a.rotation_hypotheses):
+                         a.rotation_hypotheses, a.rotation_frame, a.moved_cloud):
         lists = subset_lists(bench, row.split, a.every, a.out)
         print(f"[real_3dmatch] {row.split}: {row.title} -> {a.out / row.split / row.label}", file=sys.stderr)
         done.append((row, run_row(row, lists, frags, a.out, a)))

@@ -51,6 +51,10 @@ matching:
   rotation_hypotheses: 1     # beyond the paper: 12 | 24 | 60 rotation hypotheses for pass 1 (1 = off)
   rotation_beam: 8           # with hypotheses: the later passes follow this many best ones
   rotation_margin: 1.5       # another hypothesis replaces src as given only with this x its inliers
+  rotation_frame: none       # beyond the paper: manhattan = the 24 hypotheses from the clouds' Manhattan frames
+  frame_normal_radius: 0.25  # metres: the normals the frames are fitted to (with manhattan)
+  frame_angle_deg: 10.0      # a normal within this of an axis votes for it
+  moved_cloud: src           # src (the paper) | tgt: the cloud pass 2 and the hypotheses move; the other is seen as given
   # Beyond the paper: the final estimate's estimator, ransac | sc2 (SC2-PCR, docs/estimators.md);
   # the test-time pre-alignment always uses RANSAC. sc2's settings: the SC2-PCR paper's 3DMatch values.
   estimator: ransac

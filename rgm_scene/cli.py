@@ -15,7 +15,7 @@ from typing import Callable, NoReturn
 from rgm_scene.logs import command_logging, level_of
 from rgm_scene.paths import default_checkpoint, default_synth_root
 from rgm_scene.protocol import ESTIMATOR_SUFFIX, METHODS, SPLITS, split_method
-from rgm_scene.rotation_groups import GROUP_ORDERS
+from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES
 
 DEFAULT_CHECKPOINT = str(default_checkpoint())
 DEFAULT_SYNTH_ROOT = str(default_synth_root())
@@ -164,12 +164,21 @@ def train_main(argv=None):
 # ---------------------------------------------------------------------------------------------
 
 def add_rotation_hypotheses(p: argparse.ArgumentParser) -> None:
-    """rgm-benchmark's and rgm-register's --rotation-hypotheses (matching.rotation_hypotheses)."""
+    """rgm-benchmark's and rgm-register's --rotation-hypotheses, --rotation-frame and --moved-cloud
+    (matching.rotation_hypotheses, rotation_frame and moved_cloud)."""
     p.add_argument("--rotation-hypotheses", type=int, choices=GROUP_ORDERS, default=None, metavar="K",
                    help="beyond the paper, for scans turned beyond the model's training augmentation: run "
                         "pass 1 once per element of the rotation group of order K "
                         f"({', '.join(map(str, GROUP_ORDERS))}; 1 = off), pass 2 from the best, src as given "
                         "kept unless clearly beaten (docs/rotation_search.md; default: the checkpoint config's, 1)")
+    p.add_argument("--rotation-frame", choices=ROTATION_FRAMES, default=None,
+                   help="beyond the paper: manhattan = take the 24 hypotheses from the two scans' Manhattan frames "
+                        "(dominant orthogonal surface directions), so that one is near the truth at any turn; "
+                        "brings --rotation-hypotheses 24 (docs/rotation_search.md; default: the checkpoint config's, none)")
+    p.add_argument("--moved-cloud", choices=MOVED_CLOUDS, default=None,
+                   help="beyond the paper: tgt = the hypotheses and pass 2 move tgt, so the network sees src in the "
+                        "orientation it was scanned in (docs/rotation_search.md; default: the checkpoint config's, "
+                        "src, the paper's)")
 
 
 def benchmark_parser() -> Parser:
@@ -274,7 +283,8 @@ def benchmark_main(argv=None):
                                    fragments_root=a.fragments_root, num_workers=a.num_workers, rotate=a.rotate,
                                    estimator=a.estimator, fragment_cache_mb=a.fragment_cache_mb,
                                    allow_seen_scenes=a.allow_seen_scenes,
-                                   rotation_hypotheses=a.rotation_hypotheses)
+                                   rotation_hypotheses=a.rotation_hypotheses, rotation_frame=a.rotation_frame,
+                                   moved_cloud=a.moved_cloud)
         if a.checkpoint_per_scene is not None:
             from rgm_scene.benchmark import run_per_scene_checkpoints
 
@@ -341,7 +351,8 @@ def register_main(argv=None):
     with p.logging_for(a):
         s = _run(p.prog, register_files, a.src, a.tgt, a.checkpoint, a.out, a.device, a.tau, a.num_corr,
                  show=a.show, refine=not a.no_refine, estimator=a.estimator,
-                 max_superpoints=a.max_superpoints, rotation_hypotheses=a.rotation_hypotheses)
+                 max_superpoints=a.max_superpoints, rotation_hypotheses=a.rotation_hypotheses,
+                 rotation_frame=a.rotation_frame, moved_cloud=a.moved_cloud)
     name = {"ransac": "RANSAC", "sc2": "SC2-PCR"}[s["estimator"]]
     how = (name + " + point-to-plane ICP at " + ", ".join(f"{d:g}" for d in s["icp_distances"]) + " m"
            if s["refine"] == "icp" else name + " only, not refined (--no-refine)")

@@ -17,7 +17,7 @@ import yaml
 
 from kpconv.config import NEIGHBOR_BACKENDS
 from kpconv.config import KPFCNConfig as BackboneConfig
-from rgm_scene.rotation_groups import GROUP_ORDERS
+from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES, check_group_order
 
 
 class ConfigError(ValueError):
@@ -118,6 +118,19 @@ class MatchingConfig:
     rotation_hypotheses: int = 1
     rotation_beam: int = 8
     rotation_margin: float = 1.5
+    # Beyond the paper: none | manhattan. manhattan (with rotation_hypotheses 24): the hypotheses
+    # after the identity are M_tgt G M_src^T for the 24 G of the octahedral group, M each cloud's
+    # Manhattan frame (rgm_scene.manhattan: its normals within frame_normal_radius metres, axes
+    # fitted to the normals within frame_angle_deg), so one is near the truth however the clouds
+    # are turned. A stored config without them: none, 0.25 and 10.
+    rotation_frame: str = "none"
+    frame_normal_radius: float = 0.25
+    frame_angle_deg: float = 10.0
+    # src (the paper: pass 2 runs on src pre-aligned by pass 1's estimate) | tgt: the cloud that the
+    # later test-time passes and the rotation hypotheses move; the network sees the other as given.
+    # tgt keeps src in the orientation it was scanned in: the shipped model depends on the absolute
+    # orientation, not only on the relative one (docs/rotation_search.md). A stored config without it: src.
+    moved_cloud: str = "src"
     # Beyond the paper: ransac | sc2, the final estimate's estimator (the test-time pre-alignment
     # always uses RANSAC, so one inference cache serves both). A stored config without it: ransac.
     estimator: str = "ransac"
@@ -252,6 +265,17 @@ class Config:
         _check(self.matching.rotation_hypotheses in GROUP_ORDERS, "matching.rotation_hypotheses",
                f"must be one of {', '.join(map(str, GROUP_ORDERS))} (1 = off), got {self.matching.rotation_hypotheses!r}")
         _check(self.matching.rotation_beam >= 1, "matching.rotation_beam", "must be >= 1")
+        _check(self.matching.rotation_frame in ROTATION_FRAMES, "matching.rotation_frame",
+               f"must be one of {', '.join(ROTATION_FRAMES)}, got {self.matching.rotation_frame!r}")
+        _check(self.matching.rotation_frame == "none" or self.matching.rotation_hypotheses == 24,
+               "matching.rotation_frame", "manhattan needs rotation_hypotheses 24 (the octahedral group: "
+               f"a frame's axes have no names or signs), got {self.matching.rotation_hypotheses}")
+        _check(self.matching.moved_cloud in MOVED_CLOUDS, "matching.moved_cloud",
+               f"must be one of {', '.join(MOVED_CLOUDS)}, got {self.matching.moved_cloud!r}")
+        _check(math.isfinite(self.matching.frame_normal_radius) and self.matching.frame_normal_radius > 0,
+               "matching.frame_normal_radius", f"must be > 0 metres, got {self.matching.frame_normal_radius!r}")
+        _check(0.0 < self.matching.frame_angle_deg < 45.0, "matching.frame_angle_deg",
+               f"must be in (0, 45) degrees, got {self.matching.frame_angle_deg!r}")
         _check(math.isfinite(self.matching.rotation_margin) and self.matching.rotation_margin >= 1.0,
                "matching.rotation_margin", f"must be >= 1 (1: the best chain), got {self.matching.rotation_margin!r}")
         _check(self.matching.refine in REFINEMENTS, "matching.refine",
@@ -428,6 +452,44 @@ def parse_overrides(items) -> dict:
 def with_matching(cfg: Config, **changes) -> Config:
     """``cfg`` with the matching settings ``changes`` (keyword = MatchingConfig field) replaced."""
     return dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, **changes))
+
+
+def check_rotation_args(hypotheses: Optional[int], frame: Optional[str], moved: Optional[str] = None,
+                        names=("--rotation-hypotheses", "--rotation-frame", "--moved-cloud")) -> None:
+    """ValueError naming the argument (``names``: the three as the caller spells them) unless the
+    rotation hypotheses (None or one of GROUP_ORDERS), the rotation frame (None or one of
+    ROTATION_FRAMES) and the moved cloud (None or one of MOVED_CLOUDS) are known and can go
+    together: manhattan needs 24."""
+    if hypotheses is not None:
+        check_group_order(hypotheses, names[0])
+    if frame is not None and frame not in ROTATION_FRAMES:
+        raise ValueError(f"{names[1]} must be one of {', '.join(ROTATION_FRAMES)}, got {frame!r}")
+    if frame == "manhattan" and hypotheses not in (None, 24):
+        raise ValueError(f"{names[1]} manhattan needs {names[0]} 24 (the octahedral group), got {hypotheses}")
+    if moved is not None and moved not in MOVED_CLOUDS:
+        raise ValueError(f"{names[2]} must be one of {', '.join(MOVED_CLOUDS)}, got {moved!r}")
+
+
+def with_rotation_search(cfg: Config, hypotheses: Optional[int] = None, frame: Optional[str] = None,
+                         moved: Optional[str] = None) -> Config:
+    """``cfg`` with --rotation-hypotheses / --rotation-frame / --moved-cloud (None: the config's)
+    in its matching section; manhattan without hypotheses brings the 24 it needs. ValueError naming
+    the flags when the result pairs manhattan with another group (a config's frame, another flag's
+    order)."""
+    check_rotation_args(hypotheses, frame, moved)
+    changes = {} if hypotheses is None else {"rotation_hypotheses": int(hypotheses)}
+    if moved is not None:
+        changes["moved_cloud"] = moved
+    if frame is not None:
+        changes["rotation_frame"] = frame
+        if frame == "manhattan" and hypotheses is None:
+            changes["rotation_hypotheses"] = 24
+    out = with_matching(cfg, **changes)
+    m = out.matching
+    if m.rotation_frame == "manhattan" and m.rotation_hypotheses != 24:
+        raise ValueError(f"matching.rotation_frame manhattan needs 24 rotation hypotheses, got "
+                         f"{m.rotation_hypotheses} (--rotation-hypotheses 24, or --rotation-frame none)")
+    return out
 
 
 def load_config(path, overrides: Optional[dict] = None, rgm: bool = True) -> Config:

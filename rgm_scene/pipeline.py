@@ -27,6 +27,7 @@ import torch
 from rgm_scene.config import ESTIMATORS, REFINEMENTS, Config, MatchingConfig, check_tau
 from rgm_scene.estimators import count_inliers, ransac
 from rgm_scene.geometry import about_point, apply_transform, check_cloud, voxelize
+from rgm_scene.manhattan import frame_hypotheses
 from rgm_scene.matching import soft2hard
 from rgm_scene.refine import refine_transform
 from rgm_scene.rotation_groups import rotation_group
@@ -55,9 +56,10 @@ class PairOutput:
     t_network: float = 0.0
     t_prealign: float = 0.0
     estimate: Optional["PassEstimate"] = None
-    # the pass's tgt superpoints (features (m, V), nodes (m, 3) tensors): a later pass on the same
-    # tgt reuses them; not cached
+    # the pass's tgt and src superpoints (features (m, V), nodes (m, 3) tensors): a later pass on
+    # the same cloud reuses them; not cached
     tgt_side: Optional[tuple] = field(default=None, repr=False, compare=False)
+    src_side: Optional[tuple] = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_batch(cls, out: dict, b: int) -> "PairOutput":
@@ -256,6 +258,7 @@ def network_pass(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, b
         out = model(batch.to(device))
     pair = PairOutput.from_batch(out, 0)
     pair.tgt_side = (out["tgt_feats"][0], out["tgt_nodes"][0])
+    pair.src_side = (out["src_feats"][0], out["src_nodes"][0])
     pair.t_network = time.perf_counter() - t0
     return pair
 
@@ -269,13 +272,25 @@ def _pass1_sides(model, src, tgt, cfg: Config, device, superpoints, keys):
 
 
 def moved_pass(model, src: np.ndarray, tgt: np.ndarray, T_start: np.ndarray, cfg: Config, device, batch=None,
-               **sides) -> PairOutput:
-    """:func:`network_pass` on src (N, 3) moved by T_start (4, 4) float64: its src nodes mapped back
-    to the original src frame, its T_init T_start. ``sides``: network_pass's tgt_side / src_side."""
-    pair = network_pass(model, apply_transform(src, T_start), tgt, cfg, device, batch=batch, **sides)
-    pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_start))
+               move: str = "src", **sides) -> PairOutput:
+    """:func:`network_pass` on the pair posed by T_start (4, 4) float64, src -> tgt: src (N, 3)
+    moved by T_start, or with ``move`` 'tgt' tgt (M, 3) moved by its inverse (the same relative
+    pose, src seen as given); the moved cloud's nodes mapped back to its original frame, T_init
+    T_start. ``sides``: network_pass's tgt_side / src_side (the unmoved cloud's)."""
+    if move == "src":
+        pair = network_pass(model, apply_transform(src, T_start), tgt, cfg, device, batch=batch, **sides)
+        pair.src_nodes = apply_transform(pair.src_nodes, np.linalg.inv(T_start))
+    else:
+        pair = network_pass(model, src, apply_transform(tgt, np.linalg.inv(T_start)), cfg, device, batch=batch, **sides)
+        pair.tgt_nodes = apply_transform(pair.tgt_nodes, T_start)
     pair.T_init = T_start
     return pair
+
+
+def unmoved_side(m: MatchingConfig) -> str:
+    """The network_pass keyword (and PairOutput attribute) of the superpoints of the cloud that
+    ``m.moved_cloud`` leaves as given: a later pass reuses them."""
+    return "tgt_side" if m.moved_cloud == "src" else "src_side"
 
 
 def score_pass(pair: PairOutput, m: MatchingConfig, seed: int, device) -> Tuple[int, Optional[np.ndarray]]:
@@ -287,6 +302,16 @@ def score_pass(pair: PairOutput, m: MatchingConfig, seed: int, device) -> Tuple[
     pair.estimate = PassEstimate(T, corr.src_idx.astype(np.int64), corr.tgt_idx.astype(np.int64), int(seed),
                                  _device_type(device))
     return count_inliers(corr.src, corr.tgt, T, m.ransac_distance), T
+
+
+def start_rotations(src: np.ndarray, tgt: np.ndarray, m: MatchingConfig) -> np.ndarray:
+    """Pass 1's turns of src (H, 3, 3) float64, the identity first (src as given): the rotation
+    group of order m.rotation_hypotheses, or with m.rotation_frame manhattan the identity and the
+    24 Manhattan-frame hypotheses of the voxelised src (N, 3) and tgt (M, 3) metres."""
+    if m.rotation_frame == "manhattan":
+        turns = frame_hypotheses(src, tgt, m.frame_normal_radius, m.frame_angle_deg)
+        return np.concatenate([np.eye(3)[None], turns])
+    return rotation_group(m.rotation_hypotheses)
 
 
 def beam_order(scores, beam: int) -> list:
@@ -312,7 +337,9 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     """The network with up to ``cfg.matching.test_time_iterations`` guarded passes on a voxelised
     pair (src (N, 3), tgt (M, 3) float32 metres).
 
-    Pass 1 runs on src as given, each later pass on src moved by the kept pass's estimate. A pass's
+    Pass 1 runs on src as given, each later pass on src moved by the kept pass's estimate (with
+    ``matching.moved_cloud`` tgt, beyond the paper: on tgt moved by its inverse, src as given; so
+    too the rotation hypotheses below). A pass's
     estimate is the pre-alignment's: Soft2Hard at the config's tau on every hard match (no top-k),
     then RANSAC (the config's backend, distance and iterations, ``seed``; RANSAC whatever
     matching.estimator says, so that the cache does not depend on it) on those matches with the
@@ -325,7 +352,8 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
 
     Rotation hypotheses (``matching.rotation_hypotheses`` K > 1, beyond the paper): pass 1 runs K
     times, on src turned about its centroid by each element of the rotation group of order K
-    (tgt's backbone runs once), each scored as above. The later passes then run as chains, one from
+    (with ``rotation_frame`` manhattan: the identity, then the 24 Manhattan-frame turns of
+    :func:`start_rotations`; tgt's backbone runs once), each scored as above. The later passes then run as chains, one from
     each hypothesis of :func:`beam_order` (the ``rotation_beam`` best and the identity), each with
     its own guard, and :func:`pick_chain` chooses the chain whose kept pass is returned (its T_init
     the hypothesis's turn for a kept pass 1). passes / pass_kept are that chain's.
@@ -344,28 +372,30 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
     model.eval()
     m = cfg.matching
     iters = m.test_time_iterations
-    # pass 1's starting poses: src turned about its centroid by each element of the rotation group
-    # (matching.rotation_hypotheses; the identity first, so that alone it is the plain pass 1)
+    # pass 1's starting poses: each hypothesis about src's centroid (the identity first, so that
+    # alone it is the plain pass 1); moved_cloud says which cloud takes the pose
     centre = np.asarray(src, np.float64).mean(axis=0)
-    starts = [about_point(R, centre) for R in rotation_group(m.rotation_hypotheses)]
+    starts = [about_point(R, centre) for R in start_rotations(src, tgt, m)]
     scored = iters > 1 or len(starts) > 1   # a guard or a hypothesis choice needs each pass's estimate
     clock = {"network": 0.0, "prealign": 0.0}
-    tgt_side = None
+    # a later pass or hypothesis moves one cloud only (matching.moved_cloud): the other's
+    # superpoints are the first pass's
+    fixed_name, fixed_side = unmoved_side(m), None
 
     def run(T_start: np.ndarray, first: bool):
-        """One pass on src moved by T_start: (PairOutput, score, estimate T or None); without
+        """One pass on the pair posed by T_start: (PairOutput, score, estimate T or None); without
         ``scored`` no estimate is made (score -1, T None)."""
-        nonlocal tgt_side
-        # a later pass or hypothesis moves src only: tgt's superpoints are the first pass's
-        more = {"tgt_side": tgt_side} if tgt_side is not None else {}
+        nonlocal fixed_side
+        more = {fixed_name: fixed_side} if fixed_side is not None else {}
         t_sides = 0.0   # pass 1's cached or per-cloud backbone counts as network time
         if first and superpoints is not None:
             t0 = time.perf_counter()
             more = dict(zip(("src_side", "tgt_side"), _pass1_sides(model, src, tgt, cfg, device, superpoints, keys)))
             t_sides = time.perf_counter() - t0
-        pair = moved_pass(model, src, tgt, T_start, cfg, device, batch=batch if first else None, **more)
+        pair = moved_pass(model, src, tgt, T_start, cfg, device, batch=batch if first else None,
+                          move=m.moved_cloud, **more)
         pair.t_network += t_sides
-        tgt_side = pair.tgt_side
+        fixed_side = getattr(pair, fixed_name)
         clock["network"] += pair.t_network
         if not scored:
             return pair, -1, None
@@ -391,7 +421,7 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
         chains[h] = (chain_kept, chain_score)
     kept = chains[pick_chain(beams, {h: c[1] for h, c in chains.items()}, m.rotation_margin)][0]
     kept.t_network, kept.t_prealign = clock["network"], clock["prealign"]
-    kept.tgt_side = None   # tensors the callers do not need (and a loader must not pickle)
+    kept.tgt_side = kept.src_side = None   # tensors the callers do not need (and a loader must not pickle)
     return kept
 
 

@@ -12,13 +12,12 @@ from typing import Optional
 import numpy as np
 
 from rgm_scene.checkpoint import load_model
-from rgm_scene.config import with_matching
+from rgm_scene.config import check_rotation_args, with_rotation_search
 from rgm_scene.confidence import RULE, evidence
 from rgm_scene.data.threedmatch import load_fragment
 from rgm_scene.geometry import apply_transform
 from rgm_scene.outputs import OutputSet, out_dir_problem, output_lock
 from rgm_scene.pipeline import register, scan_warnings
-from rgm_scene.rotation_groups import check_group_order
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +28,8 @@ OUTPUTS = ("transform.txt", "aligned_src.ply", "correspondences.csv", "alignment
 
 def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=None, num_corr=None,
                    seed=0, refine: bool = True, show: bool = False, max_superpoints: Optional[int] = None,
-                   estimator: Optional[str] = None, rotation_hypotheses: Optional[int] = None) -> dict:
+                   estimator: Optional[str] = None, rotation_hypotheses: Optional[int] = None,
+                   rotation_frame: Optional[str] = None, moved_cloud: Optional[str] = None) -> dict:
     """Estimate T mapping SRC into TGT; write transform.txt, aligned_src.ply, correspondences.csv,
     alignment.png and summary.json into ``out_dir``. Inputs: .ply / .pcd / .npy, metres.
     ``refine``: point-to-plane ICP from the RANSAC estimate (the checkpoint config's icp_distance_voxels),
@@ -39,15 +39,17 @@ def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=N
     ``estimator``: 'ransac' | 'sc2' (default: the checkpoint config's matching.estimator).
     ``rotation_hypotheses``: overrides matching.rotation_hypotheses (1 | 12 | 24 | 60, pass 1 once
     per element of that rotation group, for scans whose orientations differ by more than the
-    model's training augmentation).
+    model's training augmentation); ``rotation_frame`` overrides matching.rotation_frame
+    ('manhattan': the 24 hypotheses come from the scans' Manhattan frames; it brings 24 when
+    ``rotation_hypotheses`` is None); ``moved_cloud`` overrides matching.moved_cloud ('tgt': the
+    hypotheses and pass 2 move tgt, the network sees src as given).
 
     ``out_dir`` is checked before any work and locked for the run; the previous run's outputs are
     removed first and the new ones appear together (rgm_scene.outputs), summary.json (with
     ``status`` "complete") only for a finished run; an input is never written over."""
     if num_corr is not None and not (isinstance(num_corr, int) and num_corr >= 3):
         raise ValueError(f"--num-corr must be an integer >= 3 (RANSAC needs 3 correspondences), got {num_corr!r}")
-    if rotation_hypotheses is not None:
-        check_group_order(rotation_hypotheses, "--rotation-hypotheses")
+    check_rotation_args(rotation_hypotheses, rotation_frame, moved_cloud)
     problem = out_dir_problem(str(out_dir))
     if problem:
         raise ValueError(f"--out: {problem}")
@@ -59,7 +61,8 @@ def register_files(src_path, tgt_path, checkpoint, out_dir, device="auto", tau=N
     created = not out.exists()
     try:
         summary, shown = _register_locked(outputs, src_path, tgt_path, checkpoint, device, tau, num_corr, seed,
-                                          refine, max_superpoints, estimator, rotation_hypotheses)
+                                          refine, max_superpoints, estimator, rotation_hypotheses, rotation_frame,
+                                          moved_cloud)
     except BaseException:
         if created:  # a failed run leaves no folder it made (only its lock would be in it)
             remove_if_only_lock(out)
@@ -77,15 +80,15 @@ def remove_if_only_lock(folder: Path) -> None:
 
 
 def _register_locked(outputs: OutputSet, src_path, tgt_path, checkpoint, device, tau, num_corr, seed, refine,
-                     max_superpoints, estimator=None, rotation_hypotheses=None):
+                     max_superpoints, estimator=None, rotation_hypotheses=None, rotation_frame=None,
+                     moved_cloud=None):
     """register_files' work under the lock of outputs.folder: (summary, show_alignment's arguments)."""
     with output_lock(outputs.folder, "rgm-register"):
         outputs.clear_previous()
         model, cfg, dev, _ = load_model(checkpoint, device)
         if max_superpoints is not None:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, max_superpoints=int(max_superpoints)))
-        if rotation_hypotheses is not None:
-            cfg = with_matching(cfg, rotation_hypotheses=int(rotation_hypotheses))
+        cfg = with_rotation_search(cfg, rotation_hypotheses, rotation_frame, moved_cloud)
         # float64: the pipeline centres each cloud before the float32 network sees it
         src_full = load_fragment(src_path, dtype=np.float64)
         tgt_full = load_fragment(tgt_path, dtype=np.float64)
@@ -109,7 +112,8 @@ def _register_locked(outputs: OutputSet, src_path, tgt_path, checkpoint, device,
                    "refine": reg.refine, "transform_ransac": reg.ransac_transform.tolist(),
                    "icp_distances": cfg.icp_distances() if reg.refine == "icp" else None,
                    "test_time_passes": reg.pair.passes, "test_time_pass_kept": reg.pair.pass_kept,
-                   "estimator": reg.estimator, "rotation_hypotheses": cfg.matching.rotation_hypotheses}
+                   "estimator": reg.estimator, "rotation_hypotheses": cfg.matching.rotation_hypotheses,
+                   "rotation_frame": cfg.matching.rotation_frame, "moved_cloud": cfg.matching.moved_cloud}
         with outputs.writing():
             np.savetxt(outputs.temp("transform.txt"), T, fmt="%.10f")
             write_ply(outputs.temp("aligned_src.ply"), apply_transform(src_full, T))

@@ -15,6 +15,10 @@ from functools import lru_cache
 import numpy as np
 
 GROUP_ORDERS = (1, 12, 24, 60)   # 1: no search (the paper), src as given
+# matching.rotation_frame: the group acts in src's own axes (none), or between the two clouds'
+# Manhattan frames (rgm_scene.manhattan; the octahedral group only)
+ROTATION_FRAMES = ("none", "manhattan")
+MOVED_CLOUDS = ("src", "tgt")   # matching.moved_cloud: the cloud the hypotheses and later passes move
 
 
 def _axis_angle(axis, deg: float) -> np.ndarray:

@@ -32,13 +32,13 @@ from typing import Callable, Optional, Sequence, Union
 from rgm_scene import confidence, runtime
 from rgm_scene.benchmark.context import BenchmarkRun, BenchmarkStats, benchmark_records
 from rgm_scene.benchmark.rows import fpfh_rows, rgm_rows
-from rgm_scene.config import ESTIMATORS, Config, check_tau, check_voxel_tie, with_matching
+from rgm_scene.config import (ESTIMATORS, Config, check_rotation_args, check_tau, check_voxel_tie, with_matching,
+                              with_rotation_search)
 from rgm_scene.fragment_cache import DEFAULT_MB, FragmentCache
 from rgm_scene.outputs import output_lock
 from rgm_scene.protocol import method_estimator, method_label, split_method
 from rgm_scene.report import SUMMARY_VERSION, summarise, timing_summary, write_est_logs, write_outputs
 from rgm_scene.rotation import check_rotate_seed, rotated_records, target_motions, write_rotated_benchmark
-from rgm_scene.rotation_groups import check_group_order
 
 _log = logging.getLogger("rgm_scene.benchmark")
 Folder = Union[str, PathLike]
@@ -49,13 +49,14 @@ RESULTS_VERSION = 3   # bump with any code change that alters a per-pair number:
 REFINE_KEYS = ("refine", "icp_distance_voxels", "icp_max_iteration")   # matching keys only a refined method uses
 ESTIMATOR_KEYS = ("estimator", "sc2")   # matching keys only the final estimate of an sc2 method uses
 ROTATION_KEYS = ("rotation_hypotheses", "rotation_beam", "rotation_margin")   # matching keys of the rotation search
+FRAME_KEYS = ("rotation_frame", "frame_normal_radius", "frame_angle_deg")     # ... and of its Manhattan frames
 
 
 def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = None) -> dict:
     """Everything the cached network outputs depend on besides the data: with test-time iterations
-    or rotation hypotheses (their keys recorded only above 1) the pre-alignment's Soft2Hard and
-    RANSAC settings too; the --rotate seed when there is one (absent otherwise, so the caches of
-    unrotated runs made before --rotate existed stay valid)."""
+    or rotation hypotheses (their keys recorded only above 1, the Manhattan frames' only when on)
+    the pre-alignment's Soft2Hard and RANSAC settings too; the moved cloud when it is tgt; the --rotate seed when there is one
+    (absent otherwise, so the caches of unrotated runs made before --rotate existed stay valid)."""
     m = cfg.matching
     ident = {"cache_format": CACHE_FORMAT, "results_version": RESULTS_VERSION,
              "checkpoint_sha256": checkpoint_sha256, "test_time_iterations": m.test_time_iterations,
@@ -64,11 +65,16 @@ def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = 
         ident["rotate"] = int(rotate)
     if m.rotation_hypotheses > 1:
         ident.update({k: getattr(m, k) for k in ROTATION_KEYS})
+    if m.rotation_frame != "none":
+        ident.update({k: getattr(m, k) for k in FRAME_KEYS})
+    if m.moved_cloud != "src":
+        ident["moved_cloud"] = m.moved_cloud
     if m.test_time_iterations > 1 or m.rotation_hypotheses > 1:
         # the refinement acts after the cache, so rgm and rgm+icp share one
         # the pre-alignment always uses RANSAC, so ransac and sc2 share one too
         pre = {k: v for k, v in _matching_identity(m).items()
-               if k not in ("num_corr", "test_time_iterations") + ROTATION_KEYS + REFINE_KEYS + ESTIMATOR_KEYS}
+               if k not in ("num_corr", "test_time_iterations", "moved_cloud") + ROTATION_KEYS + FRAME_KEYS
+               + REFINE_KEYS + ESTIMATOR_KEYS}
         ident["pre_alignment"] = pre
     return ident
 
@@ -76,13 +82,18 @@ def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = 
 def _matching_identity(m) -> dict:
     """The matching section as identities record it: ransac_confidence only when adaptive (below
     1), so caches and rows made before the key existed, which scored every hypothesis, stay valid;
-    the rotation search's keys only when it runs (above 1 hypothesis)."""
+    the rotation search's keys only when it runs (above 1 hypothesis), its frames' only when on."""
     d = dataclasses.asdict(m)
     if d.get("ransac_confidence") == 1.0:
         del d["ransac_confidence"]
     if d.get("rotation_hypotheses") == 1:   # likewise: rows made before the search existed
         for k in ROTATION_KEYS:
             d.pop(k, None)
+    if d.get("rotation_frame") == "none":   # and before its frames existed
+        for k in FRAME_KEYS:
+            d.pop(k, None)
+    if d.get("moved_cloud") == "src":       # and before tgt could be the moved cloud
+        del d["moved_cloud"]
     return d
 
 
@@ -200,8 +211,11 @@ class BenchmarkRequest:
     matching.estimator) makes the final estimate; it joins the label (rgm-sc2, ...), so its rows and
     results never mix with RANSAC's, while the inference cache is shared (the pre-alignment always
     uses RANSAC). ``rotation_hypotheses`` (None: the effective config's matching.rotation_hypotheses)
-    runs pass 1 once per element of that rotation group (rgm_scene.rotation_groups); it is part of
-    the cache's and the rows' identity. ``fragment_cache_mb``: each loader process's LRU of
+    runs pass 1 once per element of that rotation group (rgm_scene.rotation_groups),
+    ``rotation_frame`` (None: the config's matching.rotation_frame; 'manhattan' brings 24
+    hypotheses) takes them from the pair's Manhattan frames (rgm_scene.manhattan); both are part of
+    the cache's and the rows' identity, as is ``moved_cloud`` (None: the config's
+    matching.moved_cloud; 'tgt': the hypotheses and later passes move tgt). ``fragment_cache_mb``: each loader process's LRU of
     voxelised fragments (rgm_scene.fragment_cache; 0: off); results do not depend on it. A checkpoint that records the
     scenes it was trained on (``trained_scenes``) is refused on a benchmark holding any of them
     unless ``allow_seen_scenes``; then results.json lists them under ``scored_on_trained_scenes``.
@@ -228,6 +242,8 @@ class BenchmarkRequest:
     fragment_cache_mb: float = DEFAULT_MB
     allow_seen_scenes: bool = False
     rotation_hypotheses: Optional[int] = None
+    rotation_frame: Optional[str] = None
+    moved_cloud: Optional[str] = None
 
     @property
     def benchmark_dir(self) -> Path:
@@ -253,10 +269,11 @@ class BenchmarkRequest:
             method_label(self.method, self.estimator)  # a label naming another estimator
         if self.tau is not None:
             check_tau(self.tau)
-        if self.rotation_hypotheses is not None:
-            check_group_order(self.rotation_hypotheses, "rotation_hypotheses")
-            if not self.rgm:
-                raise ValueError(f"rotation_hypotheses: method {self.method} runs no network")
+        check_rotation_args(self.rotation_hypotheses, self.rotation_frame, self.moved_cloud,
+                            ("rotation_hypotheses", "rotation_frame", "moved_cloud"))
+        for name in ("rotation_hypotheses", "rotation_frame", "moved_cloud"):
+            if getattr(self, name) is not None and not self.rgm:
+                raise ValueError(f"{name}: method {self.method} runs no network")
         num_corr, max_pairs, num_workers = self.num_corr, self.max_pairs, self.num_workers
         if num_corr is not None and (len(num_corr) == 0 or any(int(k) != k or k < 1 for k in num_corr)):
             raise ValueError(f"num_corr must be positive integers, got {list(num_corr)!r}")
@@ -318,8 +335,7 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
         rank, world = runtime.dist_info()
         model, cfg_ckpt, dev = model_from_checkpoint(ckpt, dev, req.checkpoint)
         cfg = with_num_workers(with_settings_of(cfg_ckpt, req.cfg), req.num_workers)
-        if req.rotation_hypotheses is not None:
-            cfg = with_matching(cfg, rotation_hypotheses=int(req.rotation_hypotheses))
+        cfg = with_rotation_search(cfg, req.rotation_hypotheses, req.rotation_frame, req.moved_cloud)
         tau = cfg.matching.tau if tau is None else float(tau)
         num_corr = list(cfg.matching.num_corr if num_corr is None else num_corr)
     else:

@@ -123,3 +123,26 @@ def test_rotation_hypotheses_rows_get_their_own_folder_and_identity(tiny_root, s
     assert by["rgm_hyp12"]["identity"]["matching"]["rotation_hypotheses"] == 12
     assert "rotation_hypotheses" not in by["rgm"]["identity"]["matching"]
     assert (out / "3DMatch" / "rgm_hyp12" / "results.json").is_file()
+
+
+def test_manhattan_rows_moving_tgt_get_their_own_folder_and_identity(tiny_root, script, tiny_setup, tmp_path, capsys):
+    _, ckpt, _ = tiny_setup
+    out = tmp_path / "out"
+    rc = _main(script, tiny_root, out, ckpt, "--splits", "3DMatch", "--max-pairs", "1", "--methods", "rgm",
+               "--orientations", "original", "--rotation-hypotheses", "24", "--rotation-frame", "manhattan",
+               "--moved-cloud", "tgt", "--num-corr", "100", "--no-progress")
+    assert rc == 0
+    assert _titles(capsys.readouterr().out) == ["RGM, 24 rotation hypotheses (Manhattan frames, moving tgt)"]
+    (row,) = json.loads((out / "real_3dmatch.json").read_text())
+    assert row["label"] == "rgm_hyp24_manhattan_movetgt"
+    m = row["results"]["identity"]["matching"]
+    assert (m["rotation_frame"], m["moved_cloud"], m["rotation_hypotheses"]) == ("manhattan", "tgt", 24)
+
+
+@pytest.mark.parametrize("flags", [("--rotation-frame", "manhattan", "--rotation-hypotheses", "1", "12"),
+                                   ("--moved-cloud", "tgt")])
+def test_search_flags_without_their_rows_are_refused(tiny_root, script, tiny_setup, tmp_path, flags):
+    _, ckpt, _ = tiny_setup
+    with pytest.raises(SystemExit):
+        _main(script, tiny_root, tmp_path / "out", ckpt, "--methods", "rgm", *flags)
+    assert not (tmp_path / "out").exists()

@@ -7,7 +7,7 @@ import pytest
 from benchmark_scripts import load_script
 from harness_utils import tiny_config_file
 from rgm_scene.checkpoint import load_checkpoint
-from rgm_scene.config import ConfigError
+from rgm_scene.config import Config, ConfigError
 
 
 def test_ablate_loss_arms():
@@ -167,3 +167,48 @@ def test_ablate_tau_runs_on_the_val_folders(tiny_setup, tmp_path):
     assert stored["benchmark_root"] == str(val) and stored["fragments_root"] == str(root)
     assert all(r["scene"].startswith("synth-val-") for r in
                (json.loads(line) for line in (out / "pairs.jsonl").read_text().splitlines()))
+
+
+def test_orientation_dependence_turns_both_clouds_alike(tiny_setup, tmp_path, capsys, monkeypatch):
+    """benchmarks/orientation_dependence.py: three poses, the first the identity, all rotations; an
+    estimate that is the truth in the turned frame counts as registered for every pose (the turn is
+    taken back); and a tiny run's table, never written over."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from rgm_scene.benchmark.context import load_pair
+    from rgm_scene.data.threedmatch import load_benchmark
+
+    mod = load_script("orientation_dependence")
+    poses = mod.turns(3)
+    assert list(poses)[0] == "as given" and np.array_equal(poses["as given"], np.eye(3))
+    for R in poses.values():
+        assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    root, ckpt, _ = tiny_setup
+    val = tmp_path / "val_bench"
+    assert load_script("val_benchmark").main(["--data-root", str(root), "--out", str(val)]) == 0
+    capsys.readouterr()
+    rec = next(r for r in load_benchmark(val, "Synth3DMatch") if r.j - r.i > 1)
+    src, tgt = load_pair(root, rec)
+
+    def truth_in_the_turned_frame(out, m, seed, device):
+        s_turned = out
+        R = Rotation.align_vectors(s_turned - s_turned.mean(0), src - src.mean(0))[0].as_matrix()
+        M = np.eye(4)
+        M[:3, :3] = R
+        return 0, M @ rec.transform @ np.linalg.inv(M)
+    with monkeypatch.context() as mp:
+        mp.setattr(mod, "infer", lambda model, s, t, cfg, device: np.asarray(s, np.float64))
+        mp.setattr(mod, "score_pass", truth_in_the_turned_frame)
+        assert all(mod.registered(None, Config(), rec, src, tgt, R) for R in poses.values())
+    out = tmp_path / "orientation"
+    assert mod.main(["--benchmark-root", str(val), "--fragments-root", str(root), "--split", "Synth3DMatch",
+                     "--every", "4", "--checkpoint", str(ckpt), "--out", str(out)]) == 0
+    page = (out / "orientation.md").read_text()
+    assert page == capsys.readouterr().out
+    assert [ln.split(" | ")[0] for ln in page.splitlines() if ln.startswith("| as given") or
+            ln.startswith("| both turned")] == ["| as given", "| both turned at random",
+                                                 "| both turned 90 deg about the camera's y axis"]
+    with pytest.raises(SystemExit):   # never over an earlier page
+        mod.main(["--benchmark-root", str(val), "--fragments-root", str(root), "--split", "Synth3DMatch",
+                  "--checkpoint", str(ckpt), "--out", str(out)])

@@ -212,3 +212,28 @@ def test_orientation_dependence_turns_both_clouds_alike(tiny_setup, tmp_path, ca
     with pytest.raises(SystemExit):   # never over an earlier page
         mod.main(["--benchmark-root", str(val), "--fragments-root", str(root), "--split", "Synth3DMatch",
                   "--checkpoint", str(ckpt), "--out", str(out)])
+
+
+def test_frame_accuracy_finds_each_views_true_turn(tmp_path, capsys):
+    """benchmarks/frame_accuracy.py on hand-made views of one room corner, each in its own random
+    frame: the best of the 24 frame hypotheses is within a few degrees of every pair's gt rotation,
+    the same hypotheses as the pipeline's (src = fragment j, tgt = fragment i)."""
+    import numpy as np
+
+    from harness_utils import make_3dmatch_root
+    from rgm_scene.data.threedmatch import fragment_path, load_benchmark, load_fragment
+    from rgm_scene.geometry import rotation_error_deg, voxelize
+    from rgm_scene.manhattan import frame_hypotheses
+
+    mod = load_script("frame_accuracy")
+    make_3dmatch_root(tmp_path, n_fragments=4)
+    records = load_benchmark(tmp_path, "3DMatch")
+    err = mod.best_errors(records, tmp_path, 0.05, 0.25, 10.0)
+    assert len(err) == len(records) and err.max() < 5.0
+    r = records[0]
+    src, tgt = (voxelize(load_fragment(fragment_path(tmp_path, r.scene, k)), 0.05) for k in (r.j, r.i))
+    assert np.isclose(err[0], min(rotation_error_deg(H, r.transform[:3, :3])
+                                  for H in frame_hypotheses(src, tgt, 0.25, 10.0)), atol=1e-6)
+    assert mod.main(["--benchmark-root", str(tmp_path), "--fragments-root", str(tmp_path), "--split", "3DMatch"]) == 0
+    printed = capsys.readouterr().out
+    assert f"3DMatch: {len(records)} pairs" in printed and "100.0 % within 5 deg" in printed

@@ -339,24 +339,25 @@ def infer(model, src: np.ndarray, tgt: np.ndarray, cfg: Config, device, seed: in
 
     Pass 1 runs on src as given, each later pass on src moved by the kept pass's estimate (with
     ``matching.moved_cloud`` tgt, beyond the paper: on tgt moved by its inverse, src as given; so
-    too the rotation hypotheses below). A pass's
-    estimate is the pre-alignment's: Soft2Hard at the config's tau on every hard match (no top-k),
-    then RANSAC (the config's backend, distance and iterations, ``seed``; RANSAC whatever
-    matching.estimator says, so that the cache does not depend on it) on those matches with the
-    src nodes mapped back to the original src frame. Its score: how many of those matches the
-    estimate brings within matching.ransac_distance, counted in that original frame. The guard: a
-    later pass replaces the kept one only if its score is at least the kept one's (a tie keeps the
-    later pass, as the paper, which always keeps the last). A rejected pass ends the loop (a further
-    pass would run on the same pre-alignment again), as does a kept pass with fewer than 3 hard
-    matches (no estimate to pre-align with). With one iteration no estimate is made.
+    too the rotation hypotheses below). A pass's estimate is the pre-alignment's: Soft2Hard at the
+    config's tau on every hard match (no top-k), then RANSAC (the config's backend, distance and
+    iterations, ``seed``; RANSAC whatever matching.estimator says, so that the cache does not depend
+    on it) on those matches with the moved cloud's nodes mapped back to its original frame. Its
+    score: how many of those matches the estimate brings within matching.ransac_distance, counted
+    in the original frames. The guard: a later pass replaces the kept one only if its score is at least the
+    kept one's (a tie keeps the later pass, as the paper, which always keeps the last). A rejected
+    pass ends the loop (a further pass would run on the same pre-alignment again), as does a kept
+    pass with fewer than 3 hard matches (no estimate to pre-align with). With one iteration no
+    estimate is made.
 
     Rotation hypotheses (``matching.rotation_hypotheses`` K > 1, beyond the paper): pass 1 runs K
-    times, on src turned about its centroid by each element of the rotation group of order K
-    (with ``rotation_frame`` manhattan: the identity, then the 24 Manhattan-frame turns of
-    :func:`start_rotations`; tgt's backbone runs once), each scored as above. The later passes then run as chains, one from
-    each hypothesis of :func:`beam_order` (the ``rotation_beam`` best and the identity), each with
-    its own guard, and :func:`pick_chain` chooses the chain whose kept pass is returned (its T_init
-    the hypothesis's turn for a kept pass 1). passes / pass_kept are that chain's.
+    times, on src turned about its centroid by each element of the rotation group of order K (with
+    ``rotation_frame`` manhattan: the identity, then the 24 Manhattan-frame turns of
+    :func:`start_rotations`; the unmoved cloud's backbone runs once), each scored as above. The
+    later passes then run as chains, one from each hypothesis of :func:`beam_order` (the
+    ``rotation_beam`` best and the identity), each with its own guard, and :func:`pick_chain`
+    chooses the chain whose kept pass is returned (its T_init the hypothesis's turn for a kept pass
+    1). passes / pass_kept are that chain's.
 
     ``batch``: pass 1's PairBatch of (src, tgt) if it is already built (the benchmark's loader
     builds it beside the network); later passes always build theirs here, on ``device``, since

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 from scipy.spatial.transform import Rotation
 
 from rgm_scene.benchmark.context import load_pair
@@ -63,7 +62,6 @@ def main(argv=None) -> int:
     page = a.out / "orientation.md"
     if page.exists():
         ap.error(f"--out: {page} exists (choose another folder)")
-    torch.set_grad_enabled(False)
     model, cfg, _, _ = load_model(a.checkpoint, "cpu")
     records = [(n, rec) for n, rec in enumerate(load_benchmark(a.benchmark_root, a.split)[::a.every])
                if pair_registration(rec, None)[0] == "counted"]

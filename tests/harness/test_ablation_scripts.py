@@ -204,6 +204,8 @@ def test_orientation_dependence_turns_both_clouds_alike(tiny_setup, tmp_path, ca
     out = tmp_path / "orientation"
     assert mod.main(["--benchmark-root", str(val), "--fragments-root", str(root), "--split", "Synth3DMatch",
                      "--every", "4", "--checkpoint", str(ckpt), "--out", str(out)]) == 0
+    import torch
+    assert torch.is_grad_enabled()   # in-process: no global state left for later tests
     page = (out / "orientation.md").read_text()
     assert page == capsys.readouterr().out
     assert [ln.split(" | ")[0] for ln in page.splitlines() if ln.startswith("| as given") or

@@ -38,17 +38,21 @@ def cloud_normals(points: np.ndarray, radius: float, max_nn: int = 30) -> np.nda
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def _tent(c: np.ndarray, cos_thr: float) -> np.ndarray:
+    """The vote of a normal at |cos| ``c`` to an axis: 1 on the axis (either sign), falling
+    linearly to 0 at ``cos_thr`` and beyond."""
+    return np.clip((c - cos_thr) / (1.0 - cos_thr), 0.0, None)
+
+
 def _votes(normals: np.ndarray, axes: np.ndarray, cos_thr: float) -> np.ndarray:
-    """(A,) soft votes of ``normals`` (N, 3) for each of ``axes`` (A, 3): sum over the normals of a
-    tent in |cos| that is 1 on the axis (either sign) and 0 from ``cos_thr`` outwards."""
-    c = np.abs(normals @ axes.T)
-    return np.clip((c - cos_thr) / (1.0 - cos_thr), 0.0, None).sum(axis=0)
+    """(A,) soft votes of ``normals`` (N, 3) for each of ``axes`` (A, 3): the sum of their tents."""
+    return _tent(np.abs(normals @ axes.T), cos_thr).sum(axis=0)
 
 
 def _frame_votes(normals: np.ndarray, frames: np.ndarray, cos_thr: float) -> np.ndarray:
     """(F,) votes for each of ``frames`` (F, 3, 3): each normal votes for its nearest axis only."""
     c = np.abs(normals @ frames.transpose(1, 0, 2).reshape(3, -1)).reshape(len(normals), len(frames), 3)
-    return np.clip((c.max(axis=2) - cos_thr) / (1.0 - cos_thr), 0.0, None).sum(axis=0)
+    return _tent(c.max(axis=2), cos_thr).sum(axis=0)
 
 
 def manhattan_frame(normals: np.ndarray, angle_deg: float = 10.0, candidates: int = 400,
@@ -101,10 +105,13 @@ def cloud_frame(points: np.ndarray, normal_radius: float, angle_deg: float) -> M
     return manhattan_frame(cloud_normals(points, normal_radius), angle_deg=angle_deg)
 
 
-def frame_hypotheses(src: np.ndarray, tgt: np.ndarray, normal_radius: float, angle_deg: float) -> np.ndarray:
+def frame_turns(M_src: np.ndarray, M_tgt: np.ndarray) -> np.ndarray:
     """(24, 3, 3) float64 rotations M_tgt G M_src^T, G over the octahedral group (identity first),
-    M the Manhattan frames of src (N, 3) and tgt (M, 3) metres: turns of src, one of which aligns
-    the two frames' axes as the true rotation does."""
-    M_src = cloud_frame(src, normal_radius, angle_deg).R
-    M_tgt = cloud_frame(tgt, normal_radius, angle_deg).R
+    from the two clouds' frames (3, 3): turns of src, one of which aligns the two frames' axes as
+    the true rotation does."""
     return np.einsum("ij,gjk,lk->gil", M_tgt, rotation_group(24), M_src)
+
+
+def frame_hypotheses(src: np.ndarray, tgt: np.ndarray, normal_radius: float, angle_deg: float) -> np.ndarray:
+    """:func:`frame_turns` of the Manhattan frames of src (N, 3) and tgt (M, 3) metres."""
+    return frame_turns(cloud_frame(src, normal_radius, angle_deg).R, cloud_frame(tgt, normal_radius, angle_deg).R)

@@ -20,24 +20,23 @@ import numpy as np
 
 from rgm_scene.data.threedmatch import fragment_path, load_benchmark, load_fragment
 from rgm_scene.geometry import rotation_error_deg, voxelize
-from rgm_scene.manhattan import cloud_frame
-from rgm_scene.rotation_groups import rotation_group
+from rgm_scene.manhattan import cloud_frame, frame_turns
 
 THRESHOLDS_DEG = (2, 5, 10, 20)
 
 
 def best_errors(records, fragments_root, voxel: float, radius: float, angle: float) -> np.ndarray:
     """(P,) degrees from each record's gt rotation to the nearest of its 24 frame hypotheses
-    (each fragment's frame estimated once)."""
-    frames, group = {}, rotation_group(24)
+    (src = fragment j, tgt = fragment i; each fragment's frame estimated once)."""
+    frames = {}
 
     def frame(scene, k):
         if (scene, k) not in frames:
             pts = voxelize(load_fragment(fragment_path(fragments_root, scene, k)), voxel)
             frames[(scene, k)] = cloud_frame(pts, radius, angle).R
         return frames[(scene, k)]
-    return np.array([min(rotation_error_deg(frame(r.scene, r.i) @ G @ frame(r.scene, r.j).T, r.transform[:3, :3])
-                         for G in group) for r in records])
+    return np.array([min(rotation_error_deg(H, r.transform[:3, :3])
+                         for H in frame_turns(frame(r.scene, r.j), frame(r.scene, r.i))) for r in records])
 
 
 def main(argv=None) -> int:

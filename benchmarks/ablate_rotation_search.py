@@ -26,11 +26,11 @@ import torch
 
 from rgm_scene.benchmark.context import load_pair
 from rgm_scene.checkpoint import load_model
+from rgm_scene.config import check_rotation_args, with_matching
 from rgm_scene.data.threedmatch import load_benchmark
 from rgm_scene.geometry import about_point, voxelize
 from rgm_scene.metrics import pair_registration
 from rgm_scene.paths import default_checkpoint
-from rgm_scene.config import with_matching
 from rgm_scene.pipeline import beam_order, moved_pass, pick_chain, score_pass, start_rotations, unmoved_side
 from rgm_scene.rotation import rotated_records, target_motions
 from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES
@@ -115,8 +115,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.every < 1 or a.record_beam < max(BEAMS):
         ap.error(f"--every must be >= 1 and --record-beam >= {max(BEAMS)}")
-    if a.frame != "none" and a.hypotheses != 24:
-        ap.error(f"--frame {a.frame} needs --hypotheses 24, got {a.hypotheses}")
+    try:
+        check_rotation_args(a.hypotheses, a.frame, a.moved_cloud, ("--hypotheses", "--frame", "--moved-cloud"))
+    except ValueError as exc:
+        ap.error(str(exc))
     if a.rotate is not None and a.rotate < 0:
         ap.error(f"--rotate must be a seed >= 0, got {a.rotate}")
     for flag, path in (("--benchmark-root", a.benchmark_root), ("--fragments-root", a.fragments_root),

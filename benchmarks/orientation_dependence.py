@@ -40,7 +40,8 @@ def registered(model, cfg, rec, src, tgt, R: np.ndarray) -> bool:
     M = np.eye(4)
     M[:3, :3] = R
     out = infer(model, apply_transform(src, M), apply_transform(tgt, M), cfg, "cpu")
-    _, T = score_pass(out, cfg.matching, 0, "cpu")
+    # with a guard (test_time_iterations > 1) infer has already made the kept pass's estimate
+    T = out.estimate.transform if out.estimate is not None else score_pass(out, cfg.matching, 0, "cpu")[1]
     return bool(pair_registration(rec, None if T is None else np.linalg.inv(M) @ T @ M)[2])
 
 

@@ -173,6 +173,8 @@ def test_orientation_dependence_turns_both_clouds_alike(tiny_setup, tmp_path, ca
     """benchmarks/orientation_dependence.py: three poses, the first the identity, all rotations; an
     estimate that is the truth in the turned frame counts as registered for every pose (the turn is
     taken back); and a tiny run's table, never written over."""
+    from types import SimpleNamespace
+
     import numpy as np
     from scipy.spatial.transform import Rotation
 
@@ -191,16 +193,21 @@ def test_orientation_dependence_turns_both_clouds_alike(tiny_setup, tmp_path, ca
     rec = next(r for r in load_benchmark(val, "Synth3DMatch") if r.j - r.i > 1)
     src, tgt = load_pair(root, rec)
 
-    def truth_in_the_turned_frame(out, m, seed, device):
-        s_turned = out
+    def truth_in_the_turned_frame(s_turned):
         R = Rotation.align_vectors(s_turned - s_turned.mean(0), src - src.mean(0))[0].as_matrix()
         M = np.eye(4)
         M[:3, :3] = R
-        return 0, M @ rec.transform @ np.linalg.inv(M)
-    with monkeypatch.context() as mp:
-        mp.setattr(mod, "infer", lambda model, s, t, cfg, device: np.asarray(s, np.float64))
-        mp.setattr(mod, "score_pass", truth_in_the_turned_frame)
-        assert all(mod.registered(None, Config(), rec, src, tgt, R) for R in poses.values())
+        return M @ rec.transform @ np.linalg.inv(M)
+
+    def fake_infer(model, s, t, cfg, device, guard=True):
+        # infer's kept pass carries its estimate when a guard ran; else registered scores it
+        est = SimpleNamespace(transform=truth_in_the_turned_frame(np.asarray(s, np.float64)))
+        return SimpleNamespace(estimate=est if guard else None, s=np.asarray(s, np.float64))
+    for guard in (True, False):
+        with monkeypatch.context() as mp:
+            mp.setattr(mod, "infer", lambda *args, g=guard: fake_infer(*args, guard=g))
+            mp.setattr(mod, "score_pass", lambda out, m, seed, device: (0, truth_in_the_turned_frame(out.s)))
+            assert all(mod.registered(None, Config(), rec, src, tgt, R) for R in poses.values())
     out = tmp_path / "orientation"
     assert mod.main(["--benchmark-root", str(val), "--fragments-root", str(root), "--split", "Synth3DMatch",
                      "--every", "4", "--checkpoint", str(ckpt), "--out", str(out)]) == 0

@@ -163,7 +163,7 @@ def train_main(argv=None):
 # rgm-benchmark
 # ---------------------------------------------------------------------------------------------
 
-def add_rotation_hypotheses(p: argparse.ArgumentParser) -> None:
+def add_rotation_search(p: argparse.ArgumentParser) -> None:
     """rgm-benchmark's and rgm-register's --rotation-hypotheses, --rotation-frame and --moved-cloud
     (matching.rotation_hypotheses, rotation_frame and moved_cloud)."""
     p.add_argument("--rotation-hypotheses", type=int, choices=GROUP_ORDERS, default=None, metavar="K",
@@ -230,7 +230,7 @@ def benchmark_parser() -> Parser:
     p.add_argument("--allow-seen-scenes", action="store_true",
                    help="score a checkpoint on scenes it was trained on (refused otherwise; results.json "
                         "lists them under scored_on_trained_scenes)")
-    add_rotation_hypotheses(p)
+    add_rotation_search(p)
     p.add_argument("--replace-stale-cache", action="store_true",
                    help="remove a cache in --out made by another checkpoint or network setting "
                         "(and its per-pair results) instead of stopping with an error")
@@ -329,7 +329,7 @@ def register_main(argv=None):
                    help="RANSAC estimate only, without the point-to-plane ICP refinement")
     p.add_argument("--estimator", default=None, choices=tuple(ESTIMATOR_SUFFIX),
                    help="ransac | sc2 (SC2-PCR); default: the checkpoint config's matching.estimator (ransac)")
-    add_rotation_hypotheses(p)
+    add_rotation_search(p)
     p.add_argument("--max-superpoints", type=positive_int, default=None,
                    help="stop before the network above this many superpoints per cloud (default: the "
                         "config's data.max_superpoints, 3000; a real 3DMatch fragment gives 90-455)")

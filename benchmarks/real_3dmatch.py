@@ -327,7 +327,8 @@ def main(argv=None) -> int:
     if a.rotation_frame != "none" and 24 not in a.rotation_hypotheses:
         ap.error(f"--rotation-frame {a.rotation_frame} applies to 24 hypotheses: add 24 to --rotation-hypotheses")
     if a.moved_cloud != "src" and max(a.rotation_hypotheses) == 1:
-        ap.error(f"--moved-cloud {a.moved_cloud} applies to the rows with rotation hypotheses: add 24 to --rotation-hypotheses")
+        ap.error(f"--moved-cloud {a.moved_cloud} applies to the rows with rotation hypotheses: add a count above 1 "
+                 f"({', '.join(str(k) for k in GROUP_ORDERS if k > 1)}) to --rotation-hypotheses")
     if any(not v > 0 for v in a.fpfh_voxels):
         ap.error("--fpfh-voxels must be positive metres")
     if "rgm" in a.methods and not Path(a.checkpoint).is_file():

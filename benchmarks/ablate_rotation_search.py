@@ -132,12 +132,12 @@ def main(argv=None) -> int:
     if out.exists():
         ap.error(f"--out: {out} exists (choose another folder)")
     a.out.mkdir(parents=True, exist_ok=True)
-    torch.set_grad_enabled(False)
     model, cfg, _, _ = load_model(a.checkpoint, "cpu")
     model.eval()
     cfg = with_matching(cfg, rotation_hypotheses=a.hypotheses, rotation_frame=a.frame, moved_cloud=a.moved_cloud)
     done = []
-    with open(out, "w") as fh:
+    # no_grad as a context, not set_grad_enabled(False): main runs in-process in a test session too
+    with open(out, "w") as fh, torch.no_grad():
         for rec in records:
             src, tgt = load_pair(a.fragments_root, rec, motions)
             src, tgt = (voxelize(x, cfg.data.voxel_size) for x in (src, tgt))

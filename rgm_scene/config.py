@@ -149,7 +149,7 @@ class MatchingConfig:
         return SC2Params(**dataclasses.asdict(self.sc2)).check("matching.sc2")
 
 
-ROTATION_SAMPLINGS = ("axis_angle", "so3")
+ROTATION_SAMPLINGS = ("axis_angle", "so3", "yaw")
 
 
 @dataclass
@@ -157,7 +157,8 @@ class AugmentConfig:
     rotation_deg: float = 360.0       # maximum rotation angle (uniform axis); 360 = full SO(3)
     # axis_angle: a uniform axis and an angle uniform in [0, rotation_deg] (reaches every rotation at
     # >= 180 but favours small angles over the Haar measure); so3: uniform over the rotation group
-    # (needs rotation_deg 360), each cloud of a pair independently.
+    # (needs rotation_deg 360), each cloud of a pair independently; yaw (beyond the paper): any turn
+    # about the camera's vertical (y) axis, then axis_angle at rotation_deg (geometry.yaw_rotation).
     rotation_sampling: str = "axis_angle"
     noise_std: float = 0.005          # metres, Gaussian jitter per point
     scale_range: float = 0.0          # reserved: 0 keeps the scale exact

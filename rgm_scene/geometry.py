@@ -93,6 +93,19 @@ def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 
+def yaw_rotation(rng: np.random.Generator, jitter_deg: float) -> np.ndarray:
+    """(3, 3) float64 rotation: a turn about the y axis by an angle uniform in [0, 360) deg, then
+    :func:`random_rotation` by at most ``jitter_deg``. In a depth camera's frame (x right, y down,
+    z forward) y is the image's vertical, within the camera's pitch of gravity, so the first turn is
+    the operator turning about themself: any heading, the scan still upright."""
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    a = rng.uniform(0.0, 2.0 * np.pi)
+    c, s = np.cos(a), np.sin(a)
+    yaw = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return random_rotation(rng, jitter_deg) @ yaw
+
+
 def uniform_rotation(rng: np.random.Generator) -> np.ndarray:
     """(3, 3) float64 rotation drawn uniformly over SO(3) (the Haar measure), from ``rng``."""
     if not isinstance(rng, np.random.Generator):

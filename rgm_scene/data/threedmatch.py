@@ -23,7 +23,7 @@ import torch.utils.data
 
 from rgm_scene.data.gt_files import read_gt_info, read_gt_log, read_gt_overlap
 from rgm_scene.geometry import (apply_transform, inverse_transform, random_rotation, to_float32,
-                                uniform_rotation, voxelize)
+                                uniform_rotation, voxelize, yaw_rotation)
 
 _log = logging.getLogger(__name__)
 
@@ -367,8 +367,11 @@ class PairDataset(torch.utils.data.Dataset):
         return self.item(index, self.epoch)
 
     def _rotation(self, rng: np.random.Generator) -> np.ndarray:
-        if getattr(self.augment, "rotation_sampling", "axis_angle") == "so3":
+        sampling = getattr(self.augment, "rotation_sampling", "axis_angle")
+        if sampling == "so3":
             return uniform_rotation(rng)
+        if sampling == "yaw":
+            return yaw_rotation(rng, self.augment.rotation_deg)
         return random_rotation(rng, self.augment.rotation_deg)
 
     def item(self, index: int, epoch: int) -> dict:

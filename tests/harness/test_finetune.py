@@ -1,4 +1,5 @@
-"""Full-rotation training: SO(3)-uniform augmentation, fine-tuning from a checkpoint, rotated val."""
+"""Full-rotation training: SO(3)-uniform and heading (yaw) augmentation, fine-tuning from a checkpoint,
+rotated val."""
 import numpy as np
 import pytest
 import torch
@@ -6,7 +7,7 @@ from scipy import stats
 
 from harness_utils import tiny_config_file
 from rgm_scene.config import ConfigError, load_config
-from rgm_scene.geometry import apply_transform, random_rotation, uniform_rotation
+from rgm_scene.geometry import apply_transform, random_rotation, rotation_error_deg, uniform_rotation, yaw_rotation
 from rgm_scene.train import start_state, train
 from rgm_scene.validation import rotated_val_set
 
@@ -30,6 +31,41 @@ def test_uniform_rotation_follows_the_haar_angle_law():
     assert stats.kstest(_angles(axis_angle), _haar_angle_cdf).pvalue < 1e-6
     # seeded: the same generator state gives the same rotation
     np.testing.assert_array_equal(uniform_rotation(np.random.default_rng(5)), uniform_rotation(np.random.default_rng(5)))
+
+
+def test_yaw_rotation_turns_about_y_by_a_uniform_heading_then_jitters():
+    rng = np.random.default_rng(4)
+    Rs = [yaw_rotation(rng, 0.0) for _ in range(2000)]
+    for R in Rs[:50]:
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1)
+        np.testing.assert_allclose(R @ [0.0, 1.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)   # y stays put
+    # the heading: where z goes in the x-z plane, uniform over the circle
+    headings = np.array([np.arctan2(R[0, 2], R[2, 2]) for R in Rs])
+    assert stats.kstest(headings, stats.uniform(loc=-np.pi, scale=2 * np.pi).cdf).pvalue > 0.01
+    # the jitter: y moves by at most the jitter angle, and does move
+    tilts = [np.degrees(np.arccos(np.clip((yaw_rotation(rng, 15.0) @ [0.0, 1.0, 0.0])[1], -1, 1)))
+             for _ in range(500)]
+    assert max(tilts) <= 15.0 + 1e-9 and np.median(tilts) > 1.0
+    with pytest.raises(ValueError, match="rng"):
+        yaw_rotation(4, 15.0)
+
+
+def test_yaw_sampling_turns_each_cloud_and_t_follows(tiny_setup):
+    from rgm_scene.config import AugmentConfig
+    from rgm_scene.data.threedmatch import PairDataset
+    from rgm_scene.train import _datasets
+
+    _, val = _datasets(tiny_setup[2])
+    plain = val[0]
+    ds = PairDataset(val.records, val.fragment_root, voxel_size=val.voxel_size, seed=7,
+                   augment=AugmentConfig(rotation_deg=0.0, noise_std=0.0, rotation_sampling="yaw"))
+    a = ds[0]
+    assert _gt_residual(a) == pytest.approx(_gt_residual(plain), abs=1e-4)
+    # each cloud turned about y only (jitter 0): its y coordinates are unchanged, x-z are not
+    np.testing.assert_allclose(np.sort(a["src"][:, 1]), np.sort(plain["src"][:, 1]), atol=1e-5)
+    assert np.abs(np.sort(a["src"][:, 0]) - np.sort(plain["src"][:, 0])).max() > 0.05
+    # the two clouds' headings are drawn independently: the relative rotation changes
+    assert rotation_error_deg(a["T"][:3, :3], plain["T"][:3, :3]) > 1.0
 
 
 def test_so3_sampling_needs_the_full_angle_and_a_known_name(tmp_path, tiny_setup):
@@ -143,3 +179,20 @@ def test_resume_may_move_the_data_root(tmp_path, tiny_setup):
                                                                 "lr": 0.5}))
     with pytest.raises(ValueError, match="train.lr"):
         train(cfg3, resume=True, max_steps=3, progress=False, log=lambda *_: None)
+
+
+def test_yaw_config_differs_from_the_so3_run_only_in_augmentation_and_schedule():
+    """configs/synthmatch_yaw.yaml: the so3 run's model, lr, init and val, its own augmentation,
+    schedule and out folder, so that the two runs compare augmentations."""
+    import dataclasses
+    from pathlib import Path
+
+    configs = Path(__file__).resolve().parents[2] / "configs"
+    yaw, so3 = (load_config(configs / f"synthmatch_{n}.yaml") for n in ("yaw", "so3"))
+    assert (yaw.data.augment.rotation_sampling, yaw.data.augment.rotation_deg) == ("yaw", 15.0)
+    assert dataclasses.replace(yaw.data, augment=so3.data.augment) == so3.data
+    assert (yaw.backbone, yaw.head, yaw.loss, yaw.matching) == (so3.backbone, so3.head, so3.loss, so3.matching)
+    schedule = {"epochs", "milestones", "out_dir"}
+    assert {k: v for k, v in dataclasses.asdict(yaw.train).items() if k not in schedule} == \
+        {k: v for k, v in dataclasses.asdict(so3.train).items() if k not in schedule}
+    assert yaw.train.init_from == "rgm_scene/checkpoints/synthmatch.pt" and yaw.train.val_rotated

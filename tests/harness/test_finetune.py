@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy import stats
 
-from harness_utils import tiny_config_file
+from harness_utils import CONFIGS, tiny_config_file
 from rgm_scene.config import ConfigError, load_config
 from rgm_scene.geometry import apply_transform, random_rotation, rotation_error_deg, uniform_rotation, yaw_rotation
 from rgm_scene.train import start_state, train
@@ -58,7 +58,7 @@ def test_yaw_sampling_turns_each_cloud_and_t_follows(tiny_setup):
     _, val = _datasets(tiny_setup[2])
     plain = val[0]
     ds = PairDataset(val.records, val.fragment_root, voxel_size=val.voxel_size, seed=7,
-                   augment=AugmentConfig(rotation_deg=0.0, noise_std=0.0, rotation_sampling="yaw"))
+                     augment=AugmentConfig(rotation_deg=0.0, noise_std=0.0, rotation_sampling="yaw"))
     a = ds[0]
     assert _gt_residual(a) == pytest.approx(_gt_residual(plain), abs=1e-4)
     # each cloud turned about y only (jitter 0): its y coordinates are unchanged, x-z are not
@@ -185,10 +185,8 @@ def test_yaw_config_differs_from_the_so3_run_only_in_augmentation_and_schedule()
     """configs/synthmatch_yaw.yaml: the so3 run's model, lr, init and val, its own augmentation,
     schedule and out folder, so that the two runs compare augmentations."""
     import dataclasses
-    from pathlib import Path
 
-    configs = Path(__file__).resolve().parents[2] / "configs"
-    yaw, so3 = (load_config(configs / f"synthmatch_{n}.yaml") for n in ("yaw", "so3"))
+    yaw, so3 = (load_config(CONFIGS / f"synthmatch_{n}.yaml") for n in ("yaw", "so3"))
     assert (yaw.data.augment.rotation_sampling, yaw.data.augment.rotation_deg) == ("yaw", 15.0)
     assert dataclasses.replace(yaw.data, augment=so3.data.augment) == so3.data
     assert (yaw.backbone, yaw.head, yaw.loss, yaw.matching) == (so3.backbone, so3.head, so3.loss, so3.matching)

@@ -45,7 +45,7 @@ class PairOutput:
     (1-based) these come from; t_network: seconds in the network (all passes); t_prealign: seconds
     of the test-time Soft2Hard + RANSAC between and after passes (pre-alignment and guard).
     estimate: the kept pass's own test-time RANSAC, when one was made (test_time_iterations > 1),
-    so the benchmark need not repeat it on the same input (see :meth:`reusable_estimate`).
+    so the benchmark need not repeat it on the same input (see :meth:`PassEstimate.reusable_for`).
     """
     C: np.ndarray
     src_nodes: np.ndarray

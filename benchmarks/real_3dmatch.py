@@ -12,7 +12,8 @@ Reads the official test set in place from the public repositories' checkouts (no
 Before any work it checks the set is complete (8 scenes, 433 fragments, 1623 3DMatch and 1781
 3DLoMatch pairs, gt.info beside every gt.log) and stops with one line naming what is missing. Then
 it runs, per split, each method on the original pairs and on the rotated ones (``rgm-benchmark
---rotate SEED``: every target fragment turned by its own random rotation, uniform over SO(3)):
+--rotate SEED``: every target fragment turned by its own random rotation, uniform over SO(3); with
+``--orientations heading`` also turned about its y axis only, ``--rotate-about heading``):
 RGM (``--checkpoint``, default the shipped one, at ``--num-corr``) and FPFH at each
 ``--fpfh-voxels`` (0.025 m: the literature's setting and ``--method fpfh``'s default, the
 dataclass's data.voxel_size; 0.05 m: the shipped config's data.voxel_size), each with every final
@@ -154,6 +155,7 @@ class Row:
     hypotheses: int = 1          # RGM's matching.rotation_hypotheses (1: none, the paper's pipeline)
     frame: str = "none"          # RGM's matching.rotation_frame (manhattan: with 24 hypotheses only)
     moved: str = "src"           # RGM's matching.moved_cloud (tgt: with hypotheses only, here)
+    about: str = "so3"           # --rotate-about of a turned row: so3 | heading (about tgt's y axis)
 
     @property
     def label(self) -> str:
@@ -162,7 +164,9 @@ class Row:
         name += "" if self.hypotheses == 1 else f"_hyp{self.hypotheses}"
         name += "" if self.frame == "none" else f"_{self.frame}"
         name += "" if self.moved == "src" else f"_move{self.moved}"
-        return name if self.rotate is None else f"{name}_rotate{self.rotate}"
+        if self.rotate is None:
+            return name
+        return f"{name}_rotate{self.rotate}" if self.about == "so3" else f"{name}_heading{self.rotate}"
 
     @property
     def title(self) -> str:
@@ -173,10 +177,15 @@ class Row:
         how = ([] if self.frame == "none" else [f"{self.frame.capitalize()} frames"]) + (
             [] if self.moved == "src" else [f"moving {self.moved}"])
         name += f" ({', '.join(how)})" if how else ""
-        return name + ("" if self.rotate is None else f", rotated (--rotate {self.rotate})")
+        if self.rotate is None:
+            return name
+        return name + (f", rotated (--rotate {self.rotate})" if self.about == "so3"
+                       else f", heading-turned (--rotate {self.rotate} --rotate-about heading)")
 
 
 ESTIMATOR_TITLES = {"ransac": "RANSAC", "sc2": "SC2-PCR"}   # a title for each of config.ESTIMATORS
+# --orientations: the pairs as given, tgt turned over SO(3), tgt given a new heading (its --rotate-about)
+ORIENTATIONS = {"original": "so3", "rotated": "so3", "heading": "heading"}
 
 
 def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",), hypotheses=(1,),
@@ -191,7 +200,8 @@ def plan_rows(splits, methods, voxels, orientations, seed, estimators=("ransac",
                     for o in orientations:
                         for est in estimators:
                             rows.append(Row(split, method, voxel, None if o == "original" else seed, est, k,
-                                            frame if k == 24 else "none", moved if k > 1 else "src"))
+                                            frame if k == 24 else "none", moved if k > 1 else "src",
+                                            ORIENTATIONS[o]))
     return rows
 
 
@@ -207,7 +217,8 @@ def run_row(row: Row, bench: Path, frags: Path, out: Path, a) -> dict:
         row.split, None, out / row.split / row.label, method=row.method, checkpoint=a.checkpoint,
         num_corr=[a.num_corr] if row.method == "rgm" else None, device=a.device, cfg=cfg,
         max_pairs=a.max_pairs, progress=not a.no_progress, benchmark_root=bench,
-        fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate, estimator=row.estimator,
+        fragments_root=frags, num_workers=a.num_workers, rotate=row.rotate, rotate_about=row.about,
+        estimator=row.estimator,
         rotation_hypotheses=row.hypotheses if row.method == "rgm" else None,
         rotation_frame=row.frame if row.method == "rgm" else None,
         moved_cloud=row.moved if row.method == "rgm" else None))
@@ -296,7 +307,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--fpfh-voxels", nargs="+", type=float, default=list(FPFH_VOXELS),
                     help="FPFH voxel sizes in metres (default 0.025, the literature's and --method fpfh's "
                          "default, and 0.05, the shipped config's data.voxel_size)")
-    ap.add_argument("--orientations", nargs="+", choices=("original", "rotated"), default=["original", "rotated"])
+    ap.add_argument("--orientations", nargs="+", choices=tuple(ORIENTATIONS), default=["original", "rotated"],
+                    help="original pairs; rotated: tgt turned over SO(3) (rgm-benchmark --rotate); heading: tgt "
+                         "turned about its y axis (--rotate-about heading, beyond the paper)")
     ap.add_argument("--estimators", nargs="+", choices=ESTIMATORS, default=["ransac"],
                     help="final estimators per method (default ransac; sc2: SC2-PCR, docs/estimators.md). "
                          "An RGM sc2 row reuses the ransac row's inference cache")
@@ -363,6 +376,10 @@ def main(argv=None) -> int:
         header.append(f"- rotated: each pair's target fragment (fragment i) turned about its centroid by a "
                       f"rotation uniform over SO(3), seeded by {a.rotate} and the pair (rgm-benchmark --rotate "
                       f"{a.rotate})")
+    if "heading" in a.orientations:
+        header.append(f"- heading-turned: each pair's target fragment turned about its centroid and its own y axis "
+                      f"(the first camera's down axis) by an angle uniform over the circle, seeded by {a.rotate} "
+                      f"and the pair (rgm-benchmark --rotate {a.rotate} --rotate-about heading)")
     report = format_report(done, header)
     (a.out / "real_3dmatch.md").write_text(report)
     (a.out / "real_3dmatch.json").write_text(json.dumps(

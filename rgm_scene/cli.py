@@ -14,7 +14,7 @@ from typing import Callable, NoReturn
 
 from rgm_scene.logs import command_logging, level_of
 from rgm_scene.paths import default_checkpoint, default_synth_root
-from rgm_scene.protocol import ESTIMATOR_SUFFIX, METHODS, SPLITS, split_method
+from rgm_scene.protocol import ESTIMATOR_SUFFIX, METHODS, ROTATE_ABOUT, SPLITS, split_method
 from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES
 
 DEFAULT_CHECKPOINT = str(default_checkpoint())
@@ -223,6 +223,10 @@ def benchmark_parser() -> Parser:
                         "SO(3) and seeded by SEED and the pair, about its centroid, the ground truth with it "
                         "(the official RMSE of every estimate error unchanged): rotation robustness; use "
                         "another --out than the unrotated run's")
+    p.add_argument("--rotate-about", choices=ROTATE_ABOUT, default=None,
+                   help="with --rotate: so3 (default) or heading, a turn about the target fragment's y axis (the "
+                        "first camera's down axis, near vertical) by an angle uniform over the circle: a new "
+                        "heading without tipping the floor (beyond the paper)")
     p.add_argument("--checkpoint-per-scene", nargs="+", default=None, metavar="CKPT",
                    help="score each scene with the one of these checkpoints whose recorded training scenes "
                         "exclude it (the scene-held-out folds, docs/real_training.md): one run per checkpoint "
@@ -261,6 +265,8 @@ def benchmark_main(argv=None):
                          ("--benchmark-root", a.benchmark_root), ("--fragments-root", a.fragments_root)):
         if folder is not None and not Path(folder).is_dir():
             p.error(f"argument {flag}: folder not found: {folder}")
+    if a.rotate_about is not None and a.rotate is None:
+        p.error("argument --rotate-about: only with --rotate SEED")
     if a.checkpoint_per_scene is not None:
         if a.checkpoint != DEFAULT_CHECKPOINT:
             p.error("argument --checkpoint-per-scene: not with --checkpoint (it names the checkpoints)")
@@ -281,6 +287,7 @@ def benchmark_main(argv=None):
                                    progress=not (a.no_progress or a.quiet), replace_stale=a.replace_stale_cache,
                                    export_corr=a.export_corr, benchmark_root=a.benchmark_root,
                                    fragments_root=a.fragments_root, num_workers=a.num_workers, rotate=a.rotate,
+                                   rotate_about=a.rotate_about or "so3",
                                    estimator=a.estimator, fragment_cache_mb=a.fragment_cache_mb,
                                    allow_seen_scenes=a.allow_seen_scenes,
                                    rotation_hypotheses=a.rotation_hypotheses, rotation_frame=a.rotation_frame,

@@ -7,6 +7,8 @@ METHODS = ("rgm", "fpfh", "rgm+icp", "fpfh+icp")
 # "-sc2": the same correspondences with the SC2-PCR estimator instead of RANSAC (beyond the paper,
 # rgm_scene.sc2): again its own label everywhere, e.g. rgm-sc2, rgm-sc2+icp. RANSAC adds nothing.
 ESTIMATOR_SUFFIX = {"ransac": "", "sc2": "-sc2"}
+# rgm-benchmark --rotate-about: the target turned uniformly over SO(3) | about its y axis (rgm_scene.rotation)
+ROTATE_ABOUT = ("so3", "heading")
 
 IR_THRESHOLD = 0.10       # metres: a correspondence is an inlier closer than this under T_gt
 FMR_THRESHOLD = 0.05      # inlier ratio above which a pair counts for FMR

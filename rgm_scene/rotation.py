@@ -17,6 +17,11 @@ problem, to float rounding. The true point residuals agree too: ||T_est' x - T_g
 conjugate dT by M, and Lambda would have to follow to first order only (the quaternion part of the
 error is not linear in the translation part), so the criterion would not be exactly the original.
 tests/harness/test_rotation.py checks both claims against a brute-force correspondence RMSE.
+
+``--rotate-about heading`` (beyond the paper) draws R as a turn about the target fragment's own y
+axis instead, its angle uniform over the circle. In 3DMatch-style fragments y is the first camera's
+down axis, near vertical for a hand-held scan, so this is the turn two scans of a room mostly
+differ by (a new heading), without tipping the floor; the same centroid, criterion and seeding.
 """
 from __future__ import annotations
 
@@ -30,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
 from rgm_scene.geometry import about_point
+from rgm_scene.protocol import ROTATE_ABOUT
 
 PairId = Tuple[str, int, int]   # (scene, i, j)
 
@@ -40,12 +46,25 @@ def check_rotate_seed(seed) -> None:
         raise ValueError(f"rotate must be an integer seed >= 0 (or None: no rotation), got {seed!r}")
 
 
-def pair_rotation(seed: int, scene: str, i: int, j: int) -> np.ndarray:
-    """(3, 3) float64 rotation, uniform over SO(3), for pair (scene, i, j) under ``seed``: the same
-    for every method and run, independent across pairs (a digest of seed and pair seeds it)."""
+def check_rotate_about(about) -> None:
+    """ValueError unless ``about`` is one of ROTATE_ABOUT."""
+    if about not in ROTATE_ABOUT:
+        raise ValueError(f"rotate_about must be one of {', '.join(ROTATE_ABOUT)}, got {about!r}")
+
+
+def pair_rotation(seed: int, scene: str, i: int, j: int, about: str = "so3") -> np.ndarray:
+    """(3, 3) float64 rotation for pair (scene, i, j) under ``seed``: uniform over SO(3), or for
+    ``about='heading'`` about the y axis by an angle uniform in [0, 2 pi). The same for every
+    method and run, independent across pairs (a digest of seed and pair seeds it; the heading's
+    digest has its own prefix, so its draws are not the SO(3) ones')."""
     check_rotate_seed(seed)
-    digest = hashlib.sha256(f"rotate/{int(seed)}/{scene}/{int(i)}/{int(j)}".encode()).digest()
-    return Rotation.random(random_state=np.random.default_rng(int.from_bytes(digest[:8], "little"))).as_matrix()
+    check_rotate_about(about)
+    prefix = "rotate" if about == "so3" else "rotate-heading"
+    digest = hashlib.sha256(f"{prefix}/{int(seed)}/{scene}/{int(i)}/{int(j)}".encode()).digest()
+    rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
+    if about == "heading":
+        return Rotation.from_rotvec([0.0, rng.uniform(0.0, 2.0 * np.pi), 0.0]).as_matrix()
+    return Rotation.random(random_state=rng).as_matrix()
 
 
 def fragment_centroids(fragments_root, records: Sequence[PairRecord]) -> Dict[Tuple[str, int], np.ndarray]:
@@ -59,14 +78,17 @@ def fragment_centroids(fragments_root, records: Sequence[PairRecord]) -> Dict[Tu
     return out
 
 
-def target_motions(seed: Optional[int], fragments_root, records: Sequence[PairRecord]) -> Dict[PairId, np.ndarray]:
-    """{(scene, i, j): M (4, 4)} turning each record's target fragment (module docstring); {} for
-    seed None."""
+def target_motions(seed: Optional[int], fragments_root, records: Sequence[PairRecord],
+                   about: str = "so3") -> Dict[PairId, np.ndarray]:
+    """{(scene, i, j): M (4, 4)} turning each record's target fragment (module docstring) by
+    :func:`pair_rotation` ``about``; {} for seed None."""
     check_rotate_seed(seed)
+    check_rotate_about(about)
     if seed is None:
         return {}
     centroids = fragment_centroids(fragments_root, records)
-    return {(r.scene, r.i, r.j): about_point(pair_rotation(seed, r.scene, r.i, r.j), centroids[(r.scene, r.i)])
+    return {(r.scene, r.i, r.j): about_point(pair_rotation(seed, r.scene, r.i, r.j, about),
+                                             centroids[(r.scene, r.i)])
             for r in records}
 
 

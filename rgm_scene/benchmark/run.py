@@ -38,7 +38,8 @@ from rgm_scene.fragment_cache import DEFAULT_MB, FragmentCache
 from rgm_scene.outputs import output_lock
 from rgm_scene.protocol import method_estimator, method_label, split_method
 from rgm_scene.report import SUMMARY_VERSION, summarise, timing_summary, write_est_logs, write_outputs
-from rgm_scene.rotation import check_rotate_seed, rotated_records, target_motions, write_rotated_benchmark
+from rgm_scene.rotation import (check_rotate_about, check_rotate_seed, rotated_records, target_motions,
+                                write_rotated_benchmark)
 
 _log = logging.getLogger("rgm_scene.benchmark")
 Folder = Union[str, PathLike]
@@ -52,7 +53,16 @@ ROTATION_KEYS = ("rotation_hypotheses", "rotation_beam", "rotation_margin")   # 
 FRAME_KEYS = ("rotation_frame", "frame_normal_radius", "frame_angle_deg")     # ... and of its Manhattan frames
 
 
-def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = None) -> dict:
+def _rotate_identity(rotate: Optional[int], rotate_about: str) -> dict:
+    """The --rotate keys of an identity: none for the original pairs, the seed for a turned run,
+    and ``rotate_about`` only when it is not so3 (so SO(3) runs made before it existed stay valid)."""
+    if rotate is None:
+        return {}
+    return {"rotate": int(rotate)} if rotate_about == "so3" else {"rotate": int(rotate), "rotate_about": rotate_about}
+
+
+def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = None,
+                   rotate_about: str = "so3") -> dict:
     """Everything the cached network outputs depend on besides the data: with test-time iterations
     or rotation hypotheses (their keys recorded only above 1, the Manhattan frames' only when on)
     the pre-alignment's Soft2Hard and RANSAC settings too; the moved cloud when it is tgt; the --rotate seed when there is one
@@ -61,8 +71,7 @@ def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = 
     ident = {"cache_format": CACHE_FORMAT, "results_version": RESULTS_VERSION,
              "checkpoint_sha256": checkpoint_sha256, "test_time_iterations": m.test_time_iterations,
              "voxel_size": cfg.data.voxel_size}
-    if rotate is not None:
-        ident["rotate"] = int(rotate)
+    ident.update(_rotate_identity(rotate, rotate_about))
     if m.rotation_hypotheses > 1:
         ident.update({k: getattr(m, k) for k in ROTATION_KEYS})
     if m.rotation_frame != "none":
@@ -97,7 +106,8 @@ def _matching_identity(m) -> dict:
     return d
 
 
-def run_identity(method: str, cfg: Config, checkpoint_sha256: Optional[str], rotate: Optional[int] = None) -> dict:
+def run_identity(method: str, cfg: Config, checkpoint_sha256: Optional[str], rotate: Optional[int] = None,
+                 rotate_about: str = "so3") -> dict:
     """Everything a row depends on besides its pair's data and its key (tau, top-k); the ICP
     settings only for a refined method and the SC2 settings only for an sc2 one, so changing them
     never redoes the paper's rows (whose identity is what it was before either existed); the
@@ -119,8 +129,7 @@ def run_identity(method: str, cfg: Config, checkpoint_sha256: Optional[str], rot
                            "icp_max_iteration": m["icp_max_iteration"]}
     if estimator != "ransac":
         ident["estimator"] = {k: m[k] for k in ESTIMATOR_KEYS}
-    if rotate is not None:
-        ident["rotate"] = int(rotate)
+    ident.update(_rotate_identity(rotate, rotate_about))
     # every row carries a confidence verdict drawn with this rule: a new rule recomputes the rows
     ident["confidence_rule"] = dict(confidence.RULE)
     return ident
@@ -206,7 +215,8 @@ class BenchmarkRequest:
     train.num_workers); the cache is the same for any count. The network, the test-time passes'
     pyramids and the torch RANSAC run on ``device``. ``rotate``: an integer seed turns every pair's
     target fragment by its own random rotation about its centroid, the ground truth with it
-    (rgm_scene.rotation); the seed is part of the cache's and the rows' identity. ``estimator``
+    (rgm_scene.rotation), uniform over SO(3) or, with ``rotate_about='heading'``, about its y axis;
+    the seed (and a heading turn) is part of the cache's and the rows' identity. ``estimator``
     ('ransac' | 'sc2'; None: the method label's if it names one, else the effective config's
     matching.estimator) makes the final estimate; it joins the label (rgm-sc2, ...), so its rows and
     results never mix with RANSAC's, while the inference cache is shared (the pre-alignment always
@@ -238,6 +248,7 @@ class BenchmarkRequest:
     fragments_root: Optional[Folder] = None
     num_workers: Optional[int] = None
     rotate: Optional[int] = None
+    rotate_about: str = "so3"
     estimator: Optional[str] = None
     fragment_cache_mb: float = DEFAULT_MB
     allow_seen_scenes: bool = False
@@ -263,6 +274,9 @@ class BenchmarkRequest:
         the files are checked by run_benchmark, before the out folder is touched. Returns self."""
         split_method(self.method)  # ValueError naming the choices
         check_rotate_seed(self.rotate)
+        check_rotate_about(self.rotate_about)
+        if self.rotate is None and self.rotate_about != "so3":
+            raise ValueError(f"rotate_about {self.rotate_about!r} needs a rotate seed")
         if self.estimator is not None:
             if self.estimator not in ESTIMATORS:
                 raise ValueError(f"unknown estimator {self.estimator!r} (choose from {', '.join(ESTIMATORS)})")
@@ -295,7 +309,7 @@ def run_benchmark(request: BenchmarkRequest) -> Optional[dict]:
     (``rgm_scene.report.format_table(results)``). An RGM method's checkpoint file is read once."""
     req = request.validate()
     records = benchmark_records(req.split, req.benchmark_dir)[:req.max_pairs]
-    motions = target_motions(req.rotate, req.fragments_dir, records)
+    motions = target_motions(req.rotate, req.fragments_dir, records, req.rotate_about)
     records = rotated_records(records, motions)
     checkpoint, seen = None, []
     if req.rgm:
@@ -351,11 +365,11 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
     if estimator == "sc2":
         cfg.matching.sc2_params()  # ValueError naming the setting, before any work
     run = BenchmarkRun(records, req.fragments_dir, out_dir, cfg, BenchmarkStats(), req.progress, req.log,
-                       identity=run_identity(method, cfg, sha, req.rotate), export_corr=req.export_corr,
+                       identity=run_identity(method, cfg, sha, req.rotate, req.rotate_about), export_corr=req.export_corr,
                        benchmark_root=req.benchmark_dir, method=method, motions=dict(motions or {}),
                        fragment_cache_mb=req.fragment_cache_mb)
     if base == "rgm":
-        check_cache_identity(out_dir, cache_identity(sha, cfg, req.rotate), req.replace_stale, req.log)
+        check_cache_identity(out_dir, cache_identity(sha, cfg, req.rotate, req.rotate_about), req.replace_stale, req.log)
         per_setting = rgm_rows(run, tau, num_corr, model, dev, rank, world)
     else:
         per_setting = fpfh_rows(run)
@@ -363,6 +377,7 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
         return None
     results = _results(req.split, method, tau, req.checkpoint, run, per_setting)
     results["rotate"] = req.rotate
+    results["rotate_about"] = None if req.rotate is None else req.rotate_about
     results["scored_on_trained_scenes"] = list(seen_scenes)
     write_outputs(run.results_dir, results)
     write_est_logs(run.results_dir, req.split, records, per_setting)

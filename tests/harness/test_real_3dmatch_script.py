@@ -109,6 +109,28 @@ def test_sc2_rows_beside_ransac_share_the_folder_and_cache(tiny_root, script, ti
     assert (out / "3DMatch" / "fpfh_voxel0.1" / "fpfh-sc2" / "results.json").is_file()
 
 
+def test_heading_rows_get_their_own_folder_and_turn_about_y(tiny_root, script, tiny_setup, tmp_path, capsys):
+    _, ckpt, _ = tiny_setup
+    out = tmp_path / "out"
+    rc = _main(script, tiny_root, out, ckpt, "--splits", "3DMatch", "--max-pairs", "2", "--methods", "fpfh",
+               "--fpfh-voxels", "0.1", "--orientations", "rotated", "heading", "--rotate", "4", "--no-progress")
+    assert rc == 0
+    page = capsys.readouterr().out
+    assert _titles(page) == ["FPFH + RANSAC, voxel 0.1 m, rotated (--rotate 4)",
+                             "FPFH + RANSAC, voxel 0.1 m, heading-turned (--rotate 4 --rotate-about heading)"]
+    assert "- heading-turned: " in page
+    by = {d["label"]: d["results"] for d in json.loads((out / "real_3dmatch.json").read_text())}
+    assert set(by) == {"fpfh_voxel0.1_rotate4", "fpfh_voxel0.1_heading4"}
+    assert by["fpfh_voxel0.1_heading4"]["identity"]["rotate_about"] == "heading"
+    assert "rotate_about" not in by["fpfh_voxel0.1_rotate4"]["identity"]
+    # the heading row's ground truth differs from the original by a turn about y only
+    original = load_benchmark(tiny_root, "3DMatch")[:2]
+    turned = load_benchmark(out / "3DMatch" / "fpfh_voxel0.1_heading4" / "rotated_benchmark", "3DMatch")
+    for a, b in zip(original, turned):
+        R = b.transform[:3, :3] @ a.transform[:3, :3].T
+        assert abs(R[1, 1] - 1) < 1e-9 and abs(R[0, 0] - 1) > 1e-6
+
+
 def test_rotation_hypotheses_rows_get_their_own_folder_and_identity(tiny_root, script, tiny_setup, tmp_path, capsys):
     _, ckpt, _ = tiny_setup
     out = tmp_path / "out"

@@ -92,6 +92,38 @@ def test_rotations_uniform_over_so3_and_fixed_per_pair():
         pair_rotation(-1, "s", 0, 1)
 
 
+def test_heading_rotations_turn_about_y_uniformly_and_fixed_per_pair():
+    R = np.stack([pair_rotation(0, "s", 0, j, "heading") for j in range(2000)])
+    assert np.allclose(np.einsum("kij,kil->kjl", R, R), np.eye(3), atol=1e-12)
+    assert np.allclose(R[:, :, 1], [0.0, 1.0, 0.0]) and np.allclose(R[:, 1, :], [0.0, 1.0, 0.0])   # y stays put
+    heading = np.mod(np.arctan2(R[:, 0, 2], R[:, 0, 0]), 2 * np.pi)   # R = Ry(a): R[0, 2] = sin a, R[0, 0] = cos a
+    assert stats.kstest(heading, stats.uniform(0, 2 * np.pi).cdf).pvalue > 1e-3
+    assert np.array_equal(pair_rotation(0, "s", 0, 5, "heading"), R[5])
+    assert not np.allclose(pair_rotation(1, "s", 0, 5, "heading"), R[5])
+    assert not np.allclose(pair_rotation(0, "s", 0, 5), R[5])               # not the SO(3) draw
+    for bad in ("yaw", None):
+        with pytest.raises(ValueError, match="rotate_about"):
+            pair_rotation(0, "s", 0, 1, bad)
+
+
+def test_heading_motion_keeps_the_target_heights_and_the_criterion(tmp_path):
+    make_root(tmp_path)
+    records = load_benchmark(tmp_path, "3DMatch")
+    motions = target_motions(7, tmp_path, records, about="heading")
+    for rec, rot in zip(records, rotated_records(records, motions)):
+        M = motions[(rec.scene, rec.i, rec.j)]
+        src, tgt = load_pair(tmp_path, rec)
+        tgt2 = load_pair(tmp_path, rot, motions)[1]
+        np.testing.assert_allclose(tgt2[:, 1], tgt[:, 1], atol=1e-5)   # about y: heights kept
+        assert np.abs(tgt2 - tgt).max() > 0.1                         # and yet turned
+        s1, t1 = _gt_correspondences(src, tgt, rec.transform)
+        s2, t2 = _gt_correspondences(src, tgt2, rot.transform)
+        assert len(s1) > 100 and np.array_equal(s1, s2) and np.array_equal(t1, t2)
+        E = _error(np.random.default_rng(rec.j), 3.0, 0.05)
+        assert official_rmse(M @ rec.transform @ E, rot.transform, rot.information) == pytest.approx(
+            official_rmse(rec.transform @ E, rec.transform, rec.information), abs=1e-9)
+
+
 @pytest.fixture(scope="module")
 def tiny(tiny_setup):
     return tiny_setup
@@ -125,6 +157,12 @@ def test_rotated_benchmark_run_and_cache_identity(tiny, tmp_path):
     f1 = run(tmp_path / "f", None, method="fpfh")
     f2 = run(tmp_path / "f", 3, method="fpfh")
     assert f2["stats"]["rows_from_jsonl"] == 0 and f2["stats"]["pairs_registered"] == f1["n_pairs_all"]
+    # a heading turn of the same seed is another problem: its own identity, its own rows
+    f3 = run(tmp_path / "f", 3, method="fpfh", rotate_about="heading")
+    assert f3["stats"]["rows_from_jsonl"] == 0 and f3["rotate_about"] == "heading"
+    assert f3["identity"]["rotate_about"] == "heading" and "rotate_about" not in f2["identity"]
+    with pytest.raises(ValueError, match="rotate_about"):
+        run(tmp_path / "g", None, method="fpfh", rotate_about="heading")
 
 
 def test_cli_rotate_flag(tiny, tmp_path, capsys):
@@ -139,3 +177,11 @@ def test_cli_rotate_flag(tiny, tmp_path, capsys):
                     "fpfh", "--rotate", "5", "--no-progress", "-q"])
     out = capsys.readouterr().out
     assert "--rotate 5" in out and json.loads((tmp_path / "o" / "results.json").read_text())["rotate"] == 5
+    with pytest.raises(SystemExit) as exc:
+        benchmark_main(["--split", "3DMatch", "--data-root", str(root), "--out", str(tmp_path / "h"),
+                        "--method", "fpfh", "--rotate-about", "heading"])
+    assert exc.value.code == 2 and "--rotate-about: only with --rotate" in capsys.readouterr().err
+    assert not (tmp_path / "h").exists()
+    benchmark_main(["--split", "3DMatch", "--data-root", str(root), "--out", str(tmp_path / "h"), "--method",
+                    "fpfh", "--rotate", "5", "--rotate-about", "heading", "--no-progress", "-q"])
+    assert "--rotate 5 --rotate-about heading" in capsys.readouterr().out

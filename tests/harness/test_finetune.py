@@ -194,3 +194,19 @@ def test_yaw_config_differs_from_the_so3_run_only_in_augmentation_and_schedule()
     assert {k: v for k, v in dataclasses.asdict(yaw.train).items() if k not in schedule} == \
         {k: v for k, v in dataclasses.asdict(so3.train).items() if k not in schedule}
     assert yaw.train.init_from == "rgm_scene/checkpoints/synthmatch.pt" and yaw.train.val_rotated
+
+
+def test_width32_config_is_the_shipped_one_wider_and_longer():
+    """configs/synthmatch_w32.yaml: the shipped config with the KPFCN twice as wide, a longer decaying
+    schedule and 32 val pairs; loss, matching, data and the rest of the model are the shipped run's."""
+    import dataclasses
+
+    w32, base = (load_config(CONFIGS / f"{n}.yaml") for n in ("synthmatch_w32", "synthmatch"))
+    assert (w32.backbone.first_feats_dim, base.backbone.first_feats_dim) == (32, 16)
+    assert dataclasses.replace(w32.backbone, first_feats_dim=16) == base.backbone
+    assert (w32.head, w32.loss, w32.matching, w32.data) == (base.head, base.loss, base.matching, base.data)
+    run = {"epochs", "milestones", "out_dir", "val_max_pairs", "skip_nonfinite_grad"}
+    assert {k: v for k, v in dataclasses.asdict(w32.train).items() if k not in run} == \
+        {k: v for k, v in dataclasses.asdict(base.train).items() if k not in run}
+    assert w32.train.epochs > base.train.epochs and max(w32.train.milestones) < w32.train.epochs
+    assert w32.train.init_from is None   # from scratch

@@ -313,7 +313,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--estimators", nargs="+", choices=ESTIMATORS, default=["ransac"],
                     help="final estimators per method (default ransac; sc2: SC2-PCR, docs/estimators.md). "
                          "An RGM sc2 row reuses the ransac row's inference cache")
-    ap.add_argument("--rotate", type=int, default=0, metavar="SEED", help="the rotated rows' --rotate seed")
+    ap.add_argument("--rotate", type=int, default=0, metavar="SEED", help="the rotated and heading rows' --rotate seed")
     ap.add_argument("--rotation-hypotheses", nargs="+", type=int, choices=GROUP_ORDERS, default=[1], metavar="K",
                     help="RGM rows with each count of pass-1 rotation hypotheses (rgm-benchmark "
                          "--rotation-hypotheses; 1: none, the paper's pipeline)")

@@ -1,7 +1,8 @@
 # The width-32 long run of the embedded default (issue 19): configs/synthmatch.yaml with the KPFCN
 # twice as wide (the width ablation's lead, docs/results.md "Width and V"), trained from scratch on
 # all 180 SynthMatch 2 training rooms for 13,500 steps (2.4x the shipped run) with a decaying
-# learning rate, validated on 32 val pairs. Everything else is configs/synthmatch.yaml's.
+# learning rate, validated on 32 val pairs, a non-finite step skipped rather than fatal. Everything
+# else is configs/synthmatch.yaml's.
 backbone:
   first_subsampling_dl: 0.05
   num_layers: 4

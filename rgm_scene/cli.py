@@ -222,7 +222,8 @@ def benchmark_parser() -> Parser:
                    help="turn each pair's target fragment (fragment i) by a random rotation, uniform over "
                         "SO(3) and seeded by SEED and the pair, about its centroid, the ground truth with it "
                         "(the official RMSE of every estimate error unchanged): rotation robustness; use "
-                        "another --out than the unrotated run's")
+                        "another --out than the runs of another orientation (--rotate-about heading: a turn "
+                        "about y only)")
     p.add_argument("--rotate-about", choices=ROTATE_ABOUT, default=None,
                    help="with --rotate: so3 (default) or heading, a turn about the target fragment's y axis (the "
                         "first camera's down axis, near vertical) by an angle uniform over the circle: a new "

@@ -322,10 +322,13 @@ def format_table(results: dict, markdown: bool = False) -> str:
     refined = (f", refined by point-to-plane ICP at {refine['distances']} m (beyond the paper's protocol)"
                if refine else "")
     rotate = results.get("rotate")
-    heading = results.get("rotate_about") == "heading"
-    turned = ("" if rotate is None else
-              f", each pair's target fragment turned by a random {'heading (about its y axis)' if heading else 'rotation'}"
-              f" about its centroid (--rotate {rotate}{' --rotate-about heading' if heading else ''})")
+    if rotate is None:
+        turned = ""
+    elif results.get("rotate_about") == "heading":
+        turned = (f", each pair's target fragment turned by a random heading (about its y axis) about its "
+                  f"centroid (--rotate {rotate} --rotate-about heading)")
+    else:
+        turned = f", each pair's target fragment turned by a random rotation about its centroid (--rotate {rotate})"
     title = (f"{results['method'].upper()} on {results['split']} (tau={results['tau']}{refined}{turned}): official RR "
              f"(gt.info RMSE <= 0.2 m, pairs with j-i>1); FMR/IR on all {results['n_pairs_all']} pairs; "
              f"FMR/IR scene-averaged; RRE/RTE over successful pairs")

@@ -66,7 +66,8 @@ def cache_identity(checkpoint_sha256: str, cfg: Config, rotate: Optional[int] = 
     """Everything the cached network outputs depend on besides the data: with test-time iterations
     or rotation hypotheses (their keys recorded only above 1, the Manhattan frames' only when on)
     the pre-alignment's Soft2Hard and RANSAC settings too; the moved cloud when it is tgt; the --rotate seed when there is one
-    (absent otherwise, so the caches of unrotated runs made before --rotate existed stay valid)."""
+    (absent otherwise, so the caches of unrotated runs made before --rotate existed stay valid) and
+    ``rotate_about`` when it is heading (:func:`_rotate_identity`)."""
     m = cfg.matching
     ident = {"cache_format": CACHE_FORMAT, "results_version": RESULTS_VERSION,
              "checkpoint_sha256": checkpoint_sha256, "test_time_iterations": m.test_time_iterations,
@@ -111,7 +112,8 @@ def run_identity(method: str, cfg: Config, checkpoint_sha256: Optional[str], rot
     """Everything a row depends on besides its pair's data and its key (tau, top-k); the ICP
     settings only for a refined method and the SC2 settings only for an sc2 one, so changing them
     never redoes the paper's rows (whose identity is what it was before either existed); the
-    --rotate seed only for a rotated run (as in cache_identity); the confidence rule
+    --rotate seed only for a rotated run, and its rotate_about only for a heading one (as in
+    cache_identity); the confidence rule
     (rgm_scene.confidence.RULE) for every method."""
     base, refine = split_method(method)
     estimator = method_estimator(method)
@@ -150,7 +152,8 @@ def check_cache_identity(out_dir: Path, ident: dict, replace_stale: bool = False
     if path.is_file():
         old = json.loads(path.read_text())
         if old != ident:
-            diff = [k for k in ident if old.get(k) != ident[k]]
+            # both ways: a key only the old cache has (e.g. rotate_about) is a difference too
+            diff = [k for k in sorted(set(ident) | set(old)) if old.get(k) != ident.get(k)]
             if not replace_stale:
                 raise ValueError(f"{out_dir} holds a cache made with a different {', '.join(diff)}; "
                                  f"use another --out folder, delete {out_dir / 'cache'} and "
@@ -365,11 +368,13 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
     if estimator == "sc2":
         cfg.matching.sc2_params()  # ValueError naming the setting, before any work
     run = BenchmarkRun(records, req.fragments_dir, out_dir, cfg, BenchmarkStats(), req.progress, req.log,
-                       identity=run_identity(method, cfg, sha, req.rotate, req.rotate_about), export_corr=req.export_corr,
+                       identity=run_identity(method, cfg, sha, req.rotate, req.rotate_about),
+                       export_corr=req.export_corr,
                        benchmark_root=req.benchmark_dir, method=method, motions=dict(motions or {}),
                        fragment_cache_mb=req.fragment_cache_mb)
     if base == "rgm":
-        check_cache_identity(out_dir, cache_identity(sha, cfg, req.rotate, req.rotate_about), req.replace_stale, req.log)
+        check_cache_identity(out_dir, cache_identity(sha, cfg, req.rotate, req.rotate_about), req.replace_stale,
+                             req.log)
         per_setting = rgm_rows(run, tau, num_corr, model, dev, rank, world)
     else:
         per_setting = fpfh_rows(run)

@@ -150,9 +150,12 @@ def test_rotated_benchmark_run_and_cache_identity(tiny, tmp_path):
     # the rerun of the same rotation reuses its cache; another orientation in that folder is refused
     again = run(tmp_path / "b", 3)
     assert again["stats"]["network_calls"] == 0 and again["per_num_corr"] == turned["per_num_corr"]
+    # (the message names the differing key; tmp_path's own name holds "rotate", so match the phrase)
     for out, rotate in ((tmp_path / "a", 3), (tmp_path / "b", None), (tmp_path / "b", 4)):
-        with pytest.raises(ValueError, match="rotate"):
+        with pytest.raises(ValueError, match="a different rotate;"):
             run(out, rotate)
+    with pytest.raises(ValueError, match="a different rotate_about;"):   # the same seed, a heading turn
+        run(tmp_path / "b", 3, rotate_about="heading")
     # FPFH rows (no cache): a rotated run's rows are its own, never the unrotated ones
     f1 = run(tmp_path / "f", None, method="fpfh")
     f2 = run(tmp_path / "f", 3, method="fpfh")

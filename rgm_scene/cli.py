@@ -226,8 +226,8 @@ def benchmark_parser() -> Parser:
                         "about y only)")
     p.add_argument("--rotate-about", choices=ROTATE_ABOUT, default=None,
                    help="with --rotate: so3 (default) or heading, a turn about the target fragment's y axis (the "
-                        "first camera's down axis, near vertical) by an angle uniform over the circle: a new "
-                        "heading without tipping the floor (beyond the paper)")
+                        "first camera's down axis, tilted by its pitch) by an angle uniform over the circle: "
+                        "mostly a new heading (beyond the paper)")
     p.add_argument("--checkpoint-per-scene", nargs="+", default=None, metavar="CKPT",
                    help="score each scene with the one of these checkpoints whose recorded training scenes "
                         "exclude it (the scene-held-out folds, docs/real_training.md): one run per checkpoint "

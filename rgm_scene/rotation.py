@@ -19,9 +19,10 @@ error is not linear in the translation part), so the criterion would not be exac
 tests/harness/test_rotation.py checks both claims against a brute-force correspondence RMSE.
 
 ``--rotate-about heading`` (beyond the paper) draws R as a turn about the target fragment's own y
-axis instead, its angle uniform over the circle. In 3DMatch-style fragments y is the first camera's
-down axis, near vertical for a hand-held scan, so this is the turn two scans of a room mostly
-differ by (a new heading), without tipping the floor; the same centroid, criterion and seeding.
+axis instead, its angle uniform over the circle: the family of the yaw training augmentation. In
+3DMatch-style fragments y is the first camera's down axis, tilted from the vertical by its pitch
+(about 20 deg on real fragments, docs/real_benchmark.md), so the turn is mostly a new heading with
+some tip of the floor; the same centroid, criterion and seeding.
 """
 from __future__ import annotations
 

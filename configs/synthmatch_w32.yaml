@@ -1,8 +1,9 @@
 # The width-32 long run of the embedded default (issue 19): configs/synthmatch.yaml with the KPFCN
 # twice as wide (the width ablation's lead, docs/results.md "Width and V"), trained from scratch on
 # all 180 SynthMatch 2 training rooms for 13,500 steps (2.4x the shipped run) with a decaying
-# learning rate, validated on 32 val pairs, a non-finite step skipped rather than fatal. Everything
-# else is configs/synthmatch.yaml's.
+# learning rate from half the shipped run's (2e-3 collapsed this width at step ~4,000, docs/checkpoint.md),
+# validated on 32 val pairs, a non-finite step skipped rather than fatal. Everything else is
+# configs/synthmatch.yaml's.
 backbone:
   first_subsampling_dl: 0.05
   num_layers: 4
@@ -91,7 +92,7 @@ data:
     scale_range: 0.0
 train:
   optimizer: adam       # converges in the few CPU epochs we can afford; configs/3dmatch.yaml keeps SGD
-  lr: 0.002
+  lr: 0.001               # 0.002 collapsed at width 32 after 12 epochs (val top-1 0.30 -> 0.11, then NaN steps)
   momentum: 0.9
   nesterov: true
   weight_decay: 0.000001

@@ -323,10 +323,22 @@ def train_epoch(state: TrainState, train_set, cfg: Config, max_steps: Optional[i
     return row
 
 
+RUN_FILES = ("last.pt", "best.pt", "train_log.jsonl")   # what a run leaves in its out dir
+
+
+def is_best_epoch(history: List[dict]) -> bool:
+    """Whether the last row of ``history`` has the lowest finite val_loss of all its rows (strictly
+    below every earlier one); False without a finite val_loss (no val split, or a diverged run)."""
+    if not history or not math.isfinite(history[-1].get("val_loss", math.nan)):
+        return False
+    return all(history[-1]["val_loss"] < h["val_loss"] for h in history[:-1]
+               if math.isfinite(h.get("val_loss", math.nan)))
+
+
 def prepare_out_dir(out_dir: Path, resume: bool, overwrite: bool, delete: bool = True) -> None:
-    """An earlier run's last.pt and train_log.jsonl are continued (resume), removed (overwrite; by
-    the process that may ``delete``), or the run is refused: a new run never mixes into old files."""
-    old = [p for p in (out_dir / "last.pt", out_dir / "train_log.jsonl") if p.exists()]
+    """An earlier run's files (RUN_FILES) are continued (resume), removed (overwrite; by the
+    process that may ``delete``), or the run is refused: a new run never mixes into old files."""
+    old = [p for p in (out_dir / name for name in RUN_FILES) if p.exists()]
     if not old or resume:
         return
     if not overwrite:
@@ -339,7 +351,9 @@ def prepare_out_dir(out_dir: Path, resume: bool, overwrite: bool, delete: bool =
 def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
           log: Callable[[str], None] = _log.info, progress: bool = True, overwrite: bool = False) -> dict:
     """Train from ``cfg``; returns the per-epoch history, the step count, the checkpoint path and the
-    final TrainState. Checkpoints (last.pt) and train_log.jsonl go to ``cfg.train.out_dir``; an out
+    final TrainState. Checkpoints (last.pt, and best.pt: the resumable state of the epoch with the
+    lowest val_loss so far, so a run that later diverges can still be exported from its best
+    epoch) and train_log.jsonl go to ``cfg.train.out_dir``; an out
     dir holding an earlier run needs ``resume`` or ``overwrite``, and ``resume`` refuses a run
     trained with another config (keys outside RESUME_MAY_CHANGE). Resuming a finished run (every
     epoch done, or ``max_steps`` reached) trains nothing and returns its stored history. One line
@@ -368,6 +382,9 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
                 fh.write(json.dumps(row) + "\n")
             log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
         if state.rank == 0:
-            save_checkpoint(ckpt_path, state.checkpoint_payload(cfg))
+            payload = state.checkpoint_payload(cfg)
+            save_checkpoint(ckpt_path, payload)
+            if row is not None and is_best_epoch(state.history):
+                save_checkpoint(out_dir / "best.pt", payload)
     finish_distributed()
     return {"history": state.history, "step": state.step, "checkpoint": str(ckpt_path), "state": state}

@@ -205,8 +205,9 @@ def test_width32_config_is_the_shipped_one_wider_and_longer():
     assert (w32.backbone.first_feats_dim, base.backbone.first_feats_dim) == (32, 16)
     assert dataclasses.replace(w32.backbone, first_feats_dim=16) == base.backbone
     assert (w32.head, w32.loss, w32.matching, w32.data) == (base.head, base.loss, base.matching, base.data)
-    run = {"epochs", "milestones", "out_dir", "val_max_pairs", "skip_nonfinite_grad"}
+    run = {"epochs", "milestones", "out_dir", "val_max_pairs", "skip_nonfinite_grad", "lr"}
     assert {k: v for k, v in dataclasses.asdict(w32.train).items() if k not in run} == \
         {k: v for k, v in dataclasses.asdict(base.train).items() if k not in run}
     assert w32.train.epochs > base.train.epochs and max(w32.train.milestones) < w32.train.epochs
+    assert w32.train.lr == base.train.lr / 2
     assert w32.train.init_from is None   # from scratch

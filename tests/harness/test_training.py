@@ -58,6 +58,29 @@ def test_loss_decreases(tiny_root, tmp_path):
     assert "val_RR" in res["history"][-1]
     assert cfg.loss.feature_weight > 0 and res["history"][-1]["feature_loss"] > 0
     assert 0.0 <= res["history"][-1]["val_feature_top1"] <= 1.0
+    # best.pt: the resumable state saved at the epoch of the lowest val_loss
+    losses = [r["val_loss"] for r in res["history"]]
+    k = losses.index(min(losses))
+    best = load_checkpoint(tmp_path / "train" / "best.pt")
+    assert best["epoch"] == k + 1 and "optimizer" in best
+    assert [r["val_loss"] for r in best["history"]] == losses[:k + 1]   # (rows hold NaN: compare the losses)
+    if k == len(losses) - 1:
+        assert all(torch.equal(v, trained.state_dict()[n]) for n, v in best["model"].items())
+
+
+def test_best_epoch_is_the_strictly_lowest_finite_val_loss(tmp_path):
+    from rgm_scene.train import is_best_epoch, prepare_out_dir
+
+    rows = lambda *v: [{"val_loss": x} for x in v]
+    assert is_best_epoch(rows(0.5)) and is_best_epoch(rows(0.5, 0.4)) and is_best_epoch(rows(0.5, float("nan"), 0.4))
+    assert not is_best_epoch(rows(0.4, 0.5)) and not is_best_epoch(rows(0.4, 0.4))
+    assert not is_best_epoch(rows(0.4, float("nan"))) and not is_best_epoch([{"loss": 0.1}]) and not is_best_epoch([])
+    # a best.pt alone is an earlier run too: refused without --resume / --overwrite, removed by --overwrite
+    (tmp_path / "best.pt").write_bytes(b"x")
+    with pytest.raises(ValueError, match=r"holds an earlier run \(best.pt\)"):
+        prepare_out_dir(tmp_path, resume=False, overwrite=False)
+    prepare_out_dir(tmp_path, resume=False, overwrite=True)
+    assert not (tmp_path / "best.pt").exists()
 
 
 def _weights(path):

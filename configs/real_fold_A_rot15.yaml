@@ -84,6 +84,9 @@ data:
   val_split: val
   train_list: data/real_folds/A_train.pkl
   val_list: data/real_folds/A_val.pkl
+  mix_root: null        # beyond the paper: a second training set mixed in (rgm_scene.data.mixed)
+  mix_list: null        # its pair list; null = <mix_root>/<train_split>.pkl
+  mix_max_pairs: null   # a seeded subset of at most this many of its pairs; null = all
   voxel_size: 0.05      # metres; must equal backbone.first_subsampling_dl (the RGM methods)
   max_points: 20000
   max_superpoints: 3000   # rgm-register stops before the network above this per cloud (real fragments: 90-455)

@@ -82,6 +82,9 @@ data:
   val_split: val
   train_list: null      # pair-list pkl; null = <root>/<train_split>.pkl (e.g. Predator configs/indoor/train_info.pkl)
   val_list: null
+  mix_root: null        # beyond the paper: a second training set mixed in (rgm_scene.data.mixed)
+  mix_list: null        # its pair list; null = <mix_root>/<train_split>.pkl
+  mix_max_pairs: null   # a seeded subset of at most this many of its pairs; null = all
   voxel_size: 0.05      # metres; must equal backbone.first_subsampling_dl (the RGM methods)
   max_points: 20000
   max_superpoints: 3000   # rgm-register stops before the network above this per cloud (real fragments: 90-455)

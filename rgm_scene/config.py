@@ -173,6 +173,13 @@ class DataConfig:
     # <root>/<val_split>.pkl. Relative paths are relative to the current folder.
     train_list: Optional[str] = None
     val_list: Optional[str] = None
+    # Beyond the paper: a second training set mixed in (e.g. SynthMatch pairs into a real fold's;
+    # rgm_scene.data.mixed), read from its own root; null: none. Its pair list (null:
+    # <mix_root>/<train_split>.pkl) and a seeded subset of at most mix_max_pairs of its pairs (null:
+    # all) set its share. Validation stays on the first set's val pairs.
+    mix_root: Optional[str] = None
+    mix_list: Optional[str] = None
+    mix_max_pairs: Optional[int] = None
     voxel_size: float = 0.025
     max_points: int = 30000           # a random subset above this keeps memory bounded
     # rgm-register stops before the network above this many superpoints per cloud (the head's
@@ -305,6 +312,11 @@ class Config:
         if rgm:
             check_voxel_tie(self.data.voxel_size, self.backbone.first_subsampling_dl)
         _check(self.data.max_superpoints >= 1, "data.max_superpoints", "must be >= 1")
+        for key in ("mix_list", "mix_max_pairs"):
+            _check(getattr(self.data, key) is None or self.data.mix_root is not None, f"data.{key}",
+                   "needs data.mix_root (the folder of the mixed-in pairs' fragments)")
+        _check(self.data.mix_max_pairs is None or self.data.mix_max_pairs >= 1, "data.mix_max_pairs",
+               "must be >= 1 (or null: every pair of the mix)")
         _check(self.train.optimizer in ("sgd", "adam"), "train.optimizer", "must be 'sgd' or 'adam'")
         _check(self.train.lr > 0, "train.lr", "must be > 0")
         _check(self.train.epochs >= 1, "train.epochs", "must be >= 1")

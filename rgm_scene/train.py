@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint, load_model_weights, save_checkpoint
 from rgm_scene.config import Config, MatchingConfig, to_dict
+from rgm_scene.data.mixed import MixedPairs, mix_subset
 from rgm_scene.data.threedmatch import PairDataset, load_pair_list
 from rgm_scene.logs import bar_disable
 from rgm_scene.loss import batch_targets, feature_loss, matching_loss
@@ -76,16 +77,26 @@ def make_optimizer(cfg: Config, params):
 
 def _datasets(cfg: Config):
     root = Path(cfg.data.root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"data root not found: {root} (generate SynthMatch with "
-                                f"'python -m rgm_scene.synthmatch --root {root} --split train')")
-    def records(split, listed):
-        path = Path(listed) if listed else root / f"{split}.pkl"
+    mix_root = None if cfg.data.mix_root is None else Path(cfg.data.mix_root)
+    for folder in (root, mix_root):
+        if folder is not None and not folder.is_dir():
+            raise FileNotFoundError(f"data root not found: {folder} (generate SynthMatch with "
+                                    f"'python -m rgm_scene.synthmatch --root {folder} --split train')")
+
+    def records(split, listed, base=root):
+        path = Path(listed) if listed else base / f"{split}.pkl"
         if not path.is_file():
             raise FileNotFoundError(f"pair list not found: {path}")
         return load_pair_list(path)
     train = PairDataset(records(cfg.data.train_split, cfg.data.train_list), root, voxel_size=cfg.data.voxel_size,
                         augment=cfg.data.augment, seed=cfg.train.seed, max_points=cfg.data.max_points)
+    if mix_root is not None:
+        mixed = mix_subset(records(cfg.data.train_split, cfg.data.mix_list, mix_root), cfg.data.mix_max_pairs,
+                           cfg.train.seed)
+        # its own seed: the mix's pair k is not augmented like the first set's pair k
+        train = MixedPairs(train, PairDataset(mixed, mix_root, voxel_size=cfg.data.voxel_size,
+                                              augment=cfg.data.augment, seed=cfg.train.seed + 1,
+                                              max_points=cfg.data.max_points))
     val_records = records(cfg.data.val_split, cfg.data.val_list)
     if cfg.train.val_max_pairs is not None:
         val_records = val_records[: cfg.train.val_max_pairs]
@@ -130,7 +141,7 @@ class TrainState:
 # skipping non-finite-gradient steps changes nothing up to the step the run would have stopped at.
 # Any other change would mix two runs in one folder.
 RESUME_MAY_CHANGE = ("train.epochs", "train.device", "train.num_workers", "train.out_dir",
-                     "backbone.neighbor_backend", "train.skip_nonfinite_grad", "data.root")
+                     "backbone.neighbor_backend", "train.skip_nonfinite_grad", "data.root", "data.mix_root")
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

@@ -5,6 +5,7 @@ import socket
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -168,3 +169,43 @@ def test_resume_continues_a_finished_run_and_refuses_another_config(tiny_root, t
     res = train(longer, resume=True, **quiet)
     assert res["step"] == 2 and [r["epoch"] for r in res["history"]] == [0, 1]
     assert (tmp_path / "train" / "train_log.jsonl").read_text().count("\n") == 2
+
+
+def test_a_mixed_in_training_set_joins_the_pairs_and_the_trained_scenes(tiny_root, tmp_path):
+    """data.mix_root: the val pairs of the tiny root stand in for a second set (other scenes)."""
+    from rgm_scene.config import ConfigError
+    from rgm_scene.data.mixed import MixedPairs, mix_subset
+    from rgm_scene.data.threedmatch import PairDataset, load_pair_list
+    from rgm_scene.train import _datasets
+
+    first, mix = (load_pair_list(tiny_root / f"{s}.pkl") for s in ("train", "val"))
+    mixing = {"mix_root": str(tiny_root), "mix_list": str(tiny_root / "val.pkl")}
+    cfg = load_config(tiny_config_file(tmp_path, tiny_root, data=mixing, train={"epochs": 1, "max_steps_per_epoch": 2}))
+    train_set, val_set = _datasets(cfg)
+    n = len(first)
+    assert isinstance(train_set, MixedPairs) and len(train_set) == n + len(mix)
+    assert len(val_set) == 1 and val_set.records[0].scene == mix[0].scene   # val: the first set's own val pairs
+    alone = PairDataset(mix, tiny_root, voxel_size=cfg.data.voxel_size, augment=cfg.data.augment,
+                        seed=cfg.train.seed + 1, max_points=cfg.data.max_points)
+    got, want = train_set.item(n, 3), alone.item(0, 3)
+    assert got["scene"] == mix[0].scene != first[0].scene and np.array_equal(got["src"], want["src"])
+    assert train_set.item(0, 3)["scene"] == first[0].scene
+    with pytest.raises(IndexError):
+        train_set.item(len(train_set), 0)
+    # the checkpoint records the scenes of both sets
+    train(cfg, progress=False, log=lambda *_: None)
+    assert load_checkpoint(tmp_path / "train" / "last.pt")["trained_scenes"] == sorted({first[0].scene, mix[0].scene})
+    # a seeded subset sets the mix's share: the same pairs every time, in their own order
+    sub = mix_subset(first + mix, 3, seed=0)
+    assert sub == mix_subset(first + mix, 3, seed=0) and len(sub) == 3 and mix_subset(mix, None, 0) == mix
+    order = [(r.scene, r.i, r.j) for r in first + mix]
+    assert [order.index((r.scene, r.i, r.j)) for r in sub] == sorted(order.index((r.scene, r.i, r.j)) for r in sub)
+    capped = load_config(tiny_config_file(tmp_path, tiny_root, data={**mixing, "mix_max_pairs": 1}))
+    assert len(_datasets(capped)[0]) == n + 1
+    # refused before any work: a mix list without its root, a bad size, a missing folder
+    for bad, key in (({"mix_list": "x.pkl"}, "data.mix_list"), ({**mixing, "mix_max_pairs": 0}, "data.mix_max_pairs")):
+        with pytest.raises(ConfigError, match=key):
+            load_config(tiny_config_file(tmp_path, tiny_root, data=bad))
+    gone = load_config(tiny_config_file(tmp_path, tiny_root, data={"mix_root": str(tmp_path / "none")}))
+    with pytest.raises(FileNotFoundError, match="data root not found: .*none"):
+        _datasets(gone)

@@ -32,10 +32,9 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_fragment
-from rgm_scene.geometry import about_point
+from rgm_scene.geometry import about_point, uniform_rotation, yaw_rotation
 from rgm_scene.protocol import ROTATE_ABOUT
 
 PairId = Tuple[str, int, int]   # (scene, i, j)
@@ -63,9 +62,8 @@ def pair_rotation(seed: int, scene: str, i: int, j: int, about: str = "so3") -> 
     prefix = "rotate" if about == "so3" else "rotate-heading"
     digest = hashlib.sha256(f"{prefix}/{int(seed)}/{scene}/{int(i)}/{int(j)}".encode()).digest()
     rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
-    if about == "heading":
-        return Rotation.from_rotvec([0.0, rng.uniform(0.0, 2.0 * np.pi), 0.0]).as_matrix()
-    return Rotation.random(random_state=rng).as_matrix()
+    # the training augmentations' own draws: the heading is yaw sampling's turn, without its jitter
+    return uniform_rotation(rng) if about == "so3" else yaw_rotation(rng, 0.0)
 
 
 def fragment_centroids(fragments_root, records: Sequence[PairRecord]) -> Dict[Tuple[str, int], np.ndarray]:

@@ -16,11 +16,11 @@ from rgm_scene.data.threedmatch import PairDataset, PairRecord
 
 def mix_subset(records: Sequence[PairRecord], max_pairs: Optional[int], seed: int) -> List[PairRecord]:
     """At most ``max_pairs`` of ``records`` (None: all), a seeded subset in their own order."""
+    if max_pairs is not None and max_pairs < 1:   # before the shortcut: a bad size is bad for any list
+        raise ValueError(f"mix_max_pairs must be >= 1 or None, got {max_pairs}")
     records = list(records)
     if max_pairs is None or max_pairs >= len(records):
         return records
-    if max_pairs < 1:
-        raise ValueError(f"mix_max_pairs must be >= 1 or None, got {max_pairs}")
     keep = np.sort(np.random.default_rng([seed, 1]).choice(len(records), max_pairs, replace=False))
     return [records[k] for k in keep]
 

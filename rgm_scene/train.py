@@ -142,6 +142,10 @@ class TrainState:
 # Any other change would mix two runs in one folder.
 RESUME_MAY_CHANGE = ("train.epochs", "train.device", "train.num_workers", "train.out_dir",
                      "backbone.neighbor_backend", "train.skip_nonfinite_grad", "data.root", "data.mix_root")
+# The checkpoint a run started from is read at its first step only, so a resumed run may name it at a
+# new path (the shipped width-16 file was renamed when width 32 replaced it), but not drop or add one:
+# from scratch and fine-tuned are two runs.
+RESUME_MAY_MOVE = ("train.init_from",)
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -160,7 +164,8 @@ def resume_config_changes(ckpt: dict, cfg: Config, path="checkpoint") -> List[st
     old = _flat(to_dict(config_from_checkpoint(ckpt, path)))
     new = _flat(to_dict(cfg))
     return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new))
-            if k not in RESUME_MAY_CHANGE and old.get(k) != new.get(k)]
+            if k not in RESUME_MAY_CHANGE and old.get(k) != new.get(k)
+            and not (k in RESUME_MAY_MOVE and old.get(k) is not None and new.get(k) is not None)]
 
 
 def init_weights(model: torch.nn.Module, path, device) -> None:

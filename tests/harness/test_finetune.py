@@ -181,6 +181,28 @@ def test_resume_may_move_the_data_root(tmp_path, tiny_setup):
         train(cfg3, resume=True, max_steps=3, progress=False, log=lambda *_: None)
 
 
+def test_resume_may_find_the_init_checkpoint_at_a_new_path_but_not_drop_it(tmp_path, tiny_setup):
+    """init_from is read at a run's first step only: a renamed file resumes; from scratch <-> fine-tuned
+    are two runs and are refused."""
+    import shutil
+
+    root = tiny_setup[0]
+    for d in ("base", "c1", "c2", "c3"):
+        (tmp_path / d).mkdir()
+    base = load_config(tiny_config_file(tmp_path / "base", root, train={"epochs": 1, "max_steps_per_epoch": 1}))
+    init = train(base, max_steps=1, progress=False, log=lambda *_: None)["checkpoint"]
+
+    def cfg(init_from, out):
+        return load_config(tiny_config_file(tmp_path / out, root, train={
+            "epochs": 3, "max_steps_per_epoch": 1, "init_from": init_from, "out_dir": str(tmp_path / "run")}))
+
+    train(cfg(init, "c1"), max_steps=1, progress=False, log=lambda *_: None)
+    moved = tmp_path / "renamed.pt"
+    shutil.move(init, moved)
+    assert train(cfg(str(moved), "c2"), resume=True, max_steps=2, progress=False, log=lambda *_: None)["step"] == 2
+    with pytest.raises(ValueError, match="train.init_from"):
+        train(cfg(None, "c3"), resume=True, max_steps=3, progress=False, log=lambda *_: None)
+
 def test_yaw_config_differs_from_the_so3_run_only_in_augmentation_and_schedule():
     """configs/synthmatch_yaw.yaml: the so3 run's model, lr, init and val, its own augmentation,
     schedule and out folder, so that the two runs compare augmentations."""
@@ -193,7 +215,7 @@ def test_yaw_config_differs_from_the_so3_run_only_in_augmentation_and_schedule()
     schedule = {"epochs", "milestones", "out_dir"}
     assert {k: v for k, v in dataclasses.asdict(yaw.train).items() if k not in schedule} == \
         {k: v for k, v in dataclasses.asdict(so3.train).items() if k not in schedule}
-    assert yaw.train.init_from == "rgm_scene/checkpoints/synthmatch.pt" and yaw.train.val_rotated
+    assert yaw.train.init_from == "rgm_scene/checkpoints/synthmatch_w16.pt" and yaw.train.val_rotated
 
 
 def test_width32_config_is_the_shipped_one_wider_and_longer():

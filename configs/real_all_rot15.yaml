@@ -114,6 +114,6 @@ train:
   device: cpu
   out_dir: training/real_all_rot15
   val_max_pairs: 200        # every val pair (173)
-  init_from: rgm_scene/checkpoints/synthmatch.pt
+  init_from: rgm_scene/checkpoints/synthmatch_w16.pt
   val_rotated: false       # its plain val only, for time (the 15-degree folds score 0-4 % rotated)
   skip_nonfinite_grad: true    # NaN gradients in the edge generator's attention at step 500 (docs/checkpoint.md)

@@ -114,6 +114,6 @@ train:
   device: cpu
   out_dir: training/real_fold_B_rot15
   val_max_pairs: 100        # every val pair (93 / 80)
-  init_from: rgm_scene/checkpoints/synthmatch.pt
+  init_from: rgm_scene/checkpoints/synthmatch_w16.pt
   val_rotated: true
   skip_nonfinite_grad: true    # NaN gradients in the edge generator's attention at step 500 (docs/checkpoint.md)

@@ -110,6 +110,6 @@ train:
   device: cpu
   out_dir: out/train_synthmatch_so3
   val_max_pairs: 32
-  init_from: rgm_scene/checkpoints/synthmatch.pt
+  init_from: rgm_scene/checkpoints/synthmatch_w16.pt
   val_rotated: true
   skip_nonfinite_grad: true    # NaN gradients in the edge generator's attention at step 500 (docs/checkpoint.md)

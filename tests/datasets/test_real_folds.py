@@ -111,7 +111,7 @@ def test_fold_training_configs_train_the_shipped_model_on_their_own_lists(fold):
     assert (cfg.data.train_list, cfg.data.val_list) == (f"data/real_folds/{fold}_train.pkl",
                                                         f"data/real_folds/{fold}_val.pkl")
     assert cfg.train.out_dir == f"training/real_fold_{fold}"
-    assert cfg.train.init_from == "rgm_scene/checkpoints/synthmatch.pt" and cfg.train.val_rotated
+    assert cfg.train.init_from == "rgm_scene/checkpoints/synthmatch_w16.pt" and cfg.train.val_rotated
     folds = load_folds(REPO / "configs" / "real_folds.yaml")
     assert fold in folds.folds
 

@@ -32,5 +32,12 @@ def test_unseen_scene_and_unrecorded_checkpoint_run(tiny_setup, tmp_path):
     res = run_benchmark(BenchmarkRequest("3DMatch", root, tmp_path / "out", checkpoint=ckpt, num_corr=[50], device="cpu",
                                          progress=False))
     assert res["scored_on_trained_scenes"] == []
-    # the shipped checkpoint predates the record: nothing to refuse
-    assert trained_scenes(default_checkpoint()) == []
+    # the width-16 checkpoint predates the record: nothing to refuse
+    assert trained_scenes(default_checkpoint().with_name("synthmatch_w16.pt")) == []
+
+
+def test_shipped_checkpoint_saw_only_synthmatch_training_rooms():
+    """The width-32 default records its 180 SynthMatch training rooms, so no val or test scene (nor a
+    real 3DMatch one) is refused for it."""
+    seen = trained_scenes(default_checkpoint())
+    assert seen == [f"synth-train-{k:03d}" for k in range(180)]

@@ -203,6 +203,7 @@ def test_resume_may_find_the_init_checkpoint_at_a_new_path_but_not_drop_it(tmp_p
     with pytest.raises(ValueError, match="train.init_from"):
         train(cfg(None, "c3"), resume=True, max_steps=3, progress=False, log=lambda *_: None)
 
+
 def test_yaw_config_differs_from_the_so3_run_only_in_augmentation_and_schedule():
     """configs/synthmatch_yaw.yaml: the so3 run's model, lr, init and val, its own augmentation,
     schedule and out folder, so that the two runs compare augmentations."""

@@ -248,3 +248,37 @@ def test_mix_configs_are_the_rot15_runs_with_as_many_synthmatch_pairs(fold, size
     assert dataclasses.replace(mix.train, out_dir=base.train.out_dir) == base.train
     assert mix.train.out_dir == f"training/real_fold_{fold}_rot15_mix"
     assert (mix.backbone, mix.head, mix.loss, mix.matching) == (base.backbone, base.head, base.loss, base.matching)
+
+
+@pytest.mark.parametrize("fold", ["A", "B"])
+def test_w32_fold_configs_are_the_rot15_runs_from_the_width32_default(fold):
+    """configs/real_fold_<F>_w32.yaml: the 15-degree fold run at width 32, fine-tuned from the shipped
+    width-32 checkpoint; width, init and out dir are the only differences."""
+    import dataclasses
+
+    w32, base = (load_config(CONFIGS / f"real_fold_{fold}_{s}.yaml") for s in ("w32", "rot15"))
+    assert (base.backbone.first_feats_dim, w32.backbone.first_feats_dim) == (16, 32)
+    assert dataclasses.replace(w32.backbone, first_feats_dim=16) == base.backbone
+    assert w32.train.init_from == "rgm_scene/checkpoints/synthmatch.pt"
+    assert w32.train.out_dir == f"training/real_fold_{fold}_w32"
+    assert dataclasses.replace(w32.train, init_from=base.train.init_from, out_dir=base.train.out_dir) == base.train
+    assert (w32.head, w32.loss, w32.matching, w32.data) == (base.head, base.loss, base.matching, base.data)
+    shipped = load_config(CONFIGS / "synthmatch_w32.yaml")
+    assert w32.backbone == shipped.backbone and w32.head == shipped.head
+
+
+def test_w32_yaw_config_is_the_heading_run_at_width32_in_half_the_steps():
+    """configs/synthmatch_w32_yaw.yaml: configs/synthmatch_yaw.yaml at width 32, from the shipped
+    width-32 checkpoint, 15 epochs with the lr steps moved in proportion."""
+    import dataclasses
+
+    w32, base = (load_config(CONFIGS / f"synthmatch_{s}.yaml") for s in ("w32_yaw", "yaw"))
+    assert dataclasses.replace(w32.backbone, first_feats_dim=16) == base.backbone
+    assert w32.backbone == load_config(CONFIGS / "synthmatch_w32.yaml").backbone
+    assert (w32.train.epochs, w32.train.milestones) == (15, [10, 13])
+    assert w32.train.init_from == "rgm_scene/checkpoints/synthmatch.pt"
+    run = {"epochs", "milestones", "out_dir", "init_from"}
+    assert {k: v for k, v in dataclasses.asdict(w32.train).items() if k not in run} == \
+        {k: v for k, v in dataclasses.asdict(base.train).items() if k not in run}
+    assert (w32.head, w32.loss, w32.matching, w32.data) == (base.head, base.loss, base.matching, base.data)
+    assert w32.data.augment.rotation_sampling == "yaw"

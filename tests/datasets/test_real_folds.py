@@ -148,3 +148,17 @@ def test_all_scenes_config_is_the_fold_recipe_on_every_scene():
     differ = {"out_dir", "val_max_pairs", "val_rotated"}
     assert {k: v for k, v in dataclasses.asdict(every.train).items() if k not in differ} == \
         {k: v for k, v in dataclasses.asdict(fold.train).items() if k not in differ}
+
+
+def test_all_scenes_w32_config_is_the_w32_fold_recipe_on_every_scene():
+    import dataclasses
+
+    from rgm_scene.config import load_config
+
+    fold = load_config(REPO / "configs" / "real_fold_A_w32.yaml")
+    every = load_config(REPO / "configs" / "real_all_w32.yaml")
+    old = load_config(REPO / "configs" / "real_all_rot15.yaml")
+    assert every.data == old.data and every.train.out_dir == "training/real_all_w32"
+    assert every.backbone == fold.backbone and every.head == fold.head and every.loss == fold.loss
+    assert every.train.init_from == fold.train.init_from == "rgm_scene/checkpoints/synthmatch.pt"
+    assert dataclasses.replace(every.train, out_dir=old.train.out_dir, init_from=old.train.init_from) == old.train

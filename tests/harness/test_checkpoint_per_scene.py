@@ -139,3 +139,21 @@ def test_all_scenes_checkpoint_is_refused_on_every_official_test_scene(tmp_path)
             run_benchmark(BenchmarkRequest("3DMatch", root, out, checkpoint=ck, num_corr=[50], device="cpu",
                                            progress=False))
         assert not out.exists()
+
+
+@pytest.mark.parametrize("name, config", [("real_fold_A", "real_fold_A_w32"), ("real_fold_B", "real_fold_B_w32"),
+                                          ("real_all", "real_all_w32")])
+def test_shipped_real_checkpoints_are_their_width32_runs_at_the_chosen_step(name, config):
+    """Each shipped real checkpoint carries exactly the config docs/real_training.md names for it,
+    stopped at step 3000 (the epoch val chose), and the log beside it is that run's history."""
+    from rgm_scene.checkpoint import config_from_checkpoint
+    from rgm_scene.config import load_config
+    from rgm_scene.paths import default_checkpoint
+
+    ck = load_checkpoint(default_checkpoint().parent / f"{name}.pt")
+    assert config_from_checkpoint(ck) == load_config(REPO / "configs" / f"{config}.yaml")
+    assert ck["step"] == 3000 and "optimizer" not in ck
+    log = default_checkpoint().parent / f"{name}_train_log.jsonl"
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["step"] for r in rows] == [500, 1000, 1500, 2000, 2500, 3000]
+    assert rows == ck["history"]

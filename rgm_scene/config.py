@@ -405,7 +405,7 @@ def upgrade_legacy(data: dict) -> dict:
     lacks filled in with their legacy values, and the old matching.icp_distances (metres) turned
     into matching.icp_distance_voxels at its data.voxel_size (the same distances once scaled back;
     without either key the default voxels apply); keys it has are kept. For stored configs only:
-    YAML files must spell out every key."""
+    a YAML file (with its base chain) must spell out every key."""
     out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for section, values in LEGACY_DEFAULTS.items():
         if isinstance(out.setdefault(section, {}), dict):
@@ -505,11 +505,10 @@ def with_rotation_search(cfg: Config, hypotheses: Optional[int] = None, frame: O
     return out
 
 
-def load_config(path, overrides: Optional[dict] = None, rgm: bool = True) -> Config:
-    """Read a YAML file into a validated :class:`Config`; every section and key must be present.
-    ``overrides`` ({section: {key: value}}, nested for nested sections) replace the file's values.
-    ``rgm``: see :meth:`Config.validate` (False only for a config that drives FPFH alone)."""
-    path = Path(path)
+BASE_KEY = "base"   # a config file may name the file it changes; its own values win
+
+
+def _read_mapping(path: Path) -> dict:
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
@@ -518,6 +517,41 @@ def load_config(path, overrides: Optional[dict] = None, rgm: bool = True) -> Con
         raise ConfigError(f"config file {path} is not valid YAML: {exc}") from exc
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a mapping at the top level")
+    return data
+
+
+def read_config_dict(path, _chain: tuple = ()) -> dict:
+    """The YAML mapping of config file ``path`` with its ``base:`` chain resolved: ``base`` (a path
+    relative to the file) names another config file, read the same way; this file's sections are
+    merged into it key by key (nested sections too, a list replaces a list). So a variant states
+    only what it changes, and the result must still hold every key. ConfigError for a missing or
+    cyclic base, or a base that is not a path."""
+    path = Path(path)
+    data = _read_mapping(path)
+    if BASE_KEY not in data:
+        return data
+    base = data.pop(BASE_KEY)
+    if not isinstance(base, str) or not base.strip():
+        raise ConfigError(f"{path}: {BASE_KEY} must be the path of another config file (relative to "
+                          f"this one), got {base!r}")
+    base_path = path.parent / base
+    chain = _chain + (path.resolve(),)
+    if base_path.resolve() in chain:
+        raise ConfigError(f"{path}: {BASE_KEY} {base} leads back to {base_path.resolve().name} (a cycle)")
+    if not base_path.is_file():
+        raise ConfigError(f"{path}: {BASE_KEY} config file not found: {base_path}")
+    merged = read_config_dict(base_path, chain)
+    _merge(merged, data)
+    return merged
+
+
+def load_config(path, overrides: Optional[dict] = None, rgm: bool = True) -> Config:
+    """Read a YAML file (and its ``base:`` chain, :func:`read_config_dict`) into a validated
+    :class:`Config`; every section and key must be present once the chain is merged.
+    ``overrides`` ({section: {key: value}}, nested for nested sections) replace the file's values.
+    ``rgm``: see :meth:`Config.validate` (False only for a config that drives FPFH alone)."""
+    path = Path(path)
+    data = read_config_dict(path)
     _merge(data, overrides or {})
     matching = data.get("matching")
     if isinstance(matching, dict) and "icp_distances" in matching:

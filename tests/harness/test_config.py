@@ -281,3 +281,71 @@ def test_overrides_from_section_key_value(tmp_path):
                          ("ignore_radius=0", "section.key=value"), ("loss.gamma", "section.key=value")):
         with pytest.raises(ConfigError, match=message):
             load_config(path, parse_overrides([bad]))
+
+
+# --- base: a config file that names the file it changes ---------------------------------------------
+
+def _leaves(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_leaves(v, prefix + k + "."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def test_base_chain_is_the_base_with_the_variants_keys(tmp_path):
+    """A two-level chain gives exactly what load_config's overrides give on the root file: nested
+    keys merge (data.augment keeps its other keys), a list replaces a list."""
+    from rgm_scene.config import to_dict
+
+    (tmp_path / "root.yaml").write_text((CONFIGS / "synthmatch.yaml").read_text())
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "mid.yaml").write_text(
+        "base: ../root.yaml\nmatching:\n  tau: 0.5\ndata:\n  augment:\n    noise_std: 0.0\n")
+    (tmp_path / "sub" / "leaf.yaml").write_text("base: mid.yaml\ntrain:\n  milestones: [3]\n")
+    got = load_config(tmp_path / "sub" / "leaf.yaml")
+    want = load_config(CONFIGS / "synthmatch.yaml", overrides={
+        "matching": {"tau": 0.5}, "data": {"augment": {"noise_std": 0.0}}, "train": {"milestones": [3]}})
+    assert to_dict(got) == to_dict(want)
+    assert got.data.augment.rotation_deg == 15.0 and got.matching.tau == 0.5
+
+
+def test_base_variant_keys_are_still_checked(tmp_path):
+    (tmp_path / "root.yaml").write_text((CONFIGS / "synthmatch.yaml").read_text())
+    (tmp_path / "v.yaml").write_text("base: root.yaml\nloss:\n  tpye: ce\n")
+    with pytest.raises(ConfigError, match=r"v\.yaml: unknown config key 'loss\.tpye'"):
+        load_config(tmp_path / "v.yaml")
+
+
+@pytest.mark.parametrize("text, words", [
+    ("base: nowhere.yaml\n", r"v\.yaml: base config file not found: .*nowhere\.yaml"),
+    ("base: 3\n", r"v\.yaml: base must be the path of another config file .*got 3"),
+    ("base: ''\n", r"v\.yaml: base must be the path of another config file"),
+    ("base: [a.yaml]\n", r"v\.yaml: base must be the path of another config file"),
+    ("base: v.yaml\n", r"v\.yaml: base v\.yaml leads back to v\.yaml \(a cycle\)"),
+    ("base: w.yaml\n", r"w\.yaml: base v\.yaml leads back to v\.yaml \(a cycle\)"),
+])
+def test_bad_base_is_a_one_line_error(tmp_path, text, words):
+    (tmp_path / "v.yaml").write_text(text)
+    (tmp_path / "w.yaml").write_text("base: v.yaml\n")
+    with pytest.raises(ConfigError, match=words) as err:
+        load_config(tmp_path / "v.yaml")
+    assert "\n" not in str(err.value)
+
+
+def test_shipped_variants_state_only_what_they_change():
+    """Each shipped config with a base sets only keys whose value differs from its base's, so the
+    file reads as the list of its differences (a copied key that matches the base is noise)."""
+    from rgm_scene.config import read_config_dict
+
+    variants = [p for p in sorted(CONFIGS.glob("*.yaml")) if "base" in (yaml.safe_load(p.read_text()) or {})]
+    assert len(variants) >= 10
+    for path in variants:
+        own = yaml.safe_load(path.read_text())
+        base = _leaves(read_config_dict(path.parent / own.pop("base")))
+        for key, value in _leaves(own).items():
+            assert key in base, f"{path.name}: {key} is not a key of its base"
+            assert value != base[key], f"{path.name}: {key} = {value!r} is its base's value already"
+        load_config(path)

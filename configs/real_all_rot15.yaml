@@ -6,114 +6,11 @@
 # Lists:
 #   python -m rgm_scene.data.real_folds --benchmark-root <configs/benchmarks> --out data/real_folds
 # Data: data.root is the fragments root (<scene>/cloud_bin_<k>.pth), --data-root to read it elsewhere.
-backbone:
-  first_subsampling_dl: 0.05
-  num_layers: 4
-  conv_radius: 2.5
-  kp_extent: 2.0
-  num_kernel_points: 15
-  in_features_dim: 1
-  first_feats_dim: 16
-  final_feats_dim: 128
-  neighbor_limits: [38, 36, 36, 38]
-  norm: instance
-  group_norm_groups: 8
-  share_influence: true    # speed switches (kpconv/config.py): same outputs up to float rounding
-  cpu_kernels: true
-  two_pass_norm: true
-  # radius neighbours of the pyramid: auto = Numba for a CPU model, pykeops (else torch) beside a
-  # CUDA one (kpconv.neighbors.resolve_backend) | numba | torch | keops; the same tables from each
-  neighbor_backend: auto
-  architecture: [simple, resnetb, resnetb_strided, resnetb, resnetb, resnetb_strided, resnetb, resnetb,
-                 resnetb_strided, resnetb, resnetb, nearest_upsample, unary]
-head:
-  in_dim: 128
-  hidden_dim: 128
-  num_heads: 4
-  ff_dim: 256
-  num_blocks: 2
-  sinkhorn_iterations: 20
-  sinkhorn_slack: rpm  # rpm (the paper: slack of ones, never normalised) | ot (slack marginals m, n)
-loss:
-  type: focal          # focal | ce
-  alpha: 0.25
-  gamma: 2.0
-  gt_match_radius: 0.3
-  supervise_slack: false       # the paper's loss covers the real n x m entries only
-  ignore_radius: 0.3           # metres: unmatched pairs closer than this are not negatives; = gt_match_radius;
-                               # chosen on val over 0 (val RR 81 % vs 69 % at 1500 steps, docs/results.md, "Loss ablation")
-  feature_weight: 1.0          # InfoNCE on backbone superpoints (rgm_scene.loss.feature_loss): see docs/checkpoint.md
-  feature_temperature: 0.1
-matching:
-  tau: 0.7
-  min_score: 0.0               # Soft2Hard drops Hungarian pairs scoring below this (0: only zero-valued ones)
-  num_corr: [250, 500, 1000, 2500, 5000]
-  ransac_backend: torch
-  ransac_distance: 0.1
-  ransac_max_iteration: 50000
-  ransac_confidence: 1.0         # torch RANSAC: adaptive termination below 1 (1 = off, every hypothesis)
-  test_time_iterations: 2
-  rotation_hypotheses: 1     # beyond the paper: 12 | 24 | 60 rotation hypotheses for pass 1 (1 = off)
-  rotation_beam: 8           # with hypotheses: the later passes follow this many best ones
-  rotation_margin: 1.5       # another hypothesis replaces src as given only with this x its inliers
-  rotation_frame: none       # beyond the paper: manhattan = the 24 hypotheses from the clouds' Manhattan frames
-  frame_normal_radius: 0.25  # metres: the normals the frames are fitted to (with manhattan)
-  frame_angle_deg: 10.0      # a normal within this of an axis votes for it
-  moved_cloud: src           # src (the paper) | tgt: the cloud pass 2 and the hypotheses move; the other is seen as given
-  # Beyond the paper: the final estimate's estimator, ransac | sc2 (SC2-PCR, docs/estimators.md);
-  # the test-time pre-alignment always uses RANSAC. sc2's settings: the SC2-PCR paper's 3DMatch values.
-  estimator: ransac
-  sc2:
-    d_thr: 0.1                 # metres: compatible below this change of length
-    inlier_distance: 0.1       # metres: a hypothesis's inliers
-    seed_ratio: 0.2            # seeds: this fraction of the correspondences
-    nms_radius: 0.1            # metres: non-maximum suppression of the seed scores
-    k1: 30                     # first-stage consensus set
-    k2: 20                     # second-stage consensus set
-    refine_iterations: 10      # reweighted SVD rounds on the winner's inliers
-  # Beyond the paper: point-to-plane ICP after RANSAC. This is pipeline.register's default; the
-  # benchmark follows its --method (rgm or rgm+icp), rgm-register refines unless --no-refine.
-  refine: none                 # none | icp
-  # 0.1, 0.05, 0.025 m at 0.05 m, chosen on SynthMatch val (docs/results.md, "ICP refinement"): a coarser
-  # first stage (6 voxels) slid right estimates of low-overlap pairs onto other surfaces.
-  icp_distance_voxels: [2, 1, 0.5]   # input voxels (data.voxel_size), coarse to fine, one ICP stage each
-  icp_max_iteration: 30        # per stage
+base: real_fold_A_rot15.yaml   # every key not set below is real_fold_A_rot15.yaml's
 data:
-  root: data/real/test   # the official test fragments (DEVELOPERS.md), never committed
-  train_split: train
-  val_split: val
   train_list: data/real_folds/all_train.pkl
   val_list: data/real_folds/all_val.pkl
-  mix_root: null        # beyond the paper: a second training set mixed in (rgm_scene.data.mixed)
-  mix_list: null        # its pair list; null = <mix_root>/<train_split>.pkl
-  mix_max_pairs: null   # a seeded subset of at most this many of its pairs; null = all
-  voxel_size: 0.05      # metres; must equal backbone.first_subsampling_dl (the RGM methods)
-  max_points: 20000
-  max_superpoints: 3000   # rgm-register stops before the network above this per cloud (real fragments: 90-455)
-  augment:
-    rotation_deg: 15.0
-    rotation_sampling: axis_angle   # the shipped checkpoint's augmentation (configs/synthmatch.yaml)
-    noise_std: 0.005
-    scale_range: 0.0
 train:
-  optimizer: adam       # converges in the few CPU epochs we can afford; configs/3dmatch.yaml keeps SGD
-  lr: 0.0001               # fine-tuning: 1e-3 collapsed the backbone's features within 300 steps (docs/checkpoint.md)
-  momentum: 0.9
-  nesterov: true
-  weight_decay: 0.000001
-  milestones: [4, 5]
-  lr_gamma: 0.3
-  epochs: 6                # 3,000 steps of 500-pair epochs (1.1 passes over the 2.7k training pairs)
-  batch_size: 1
-  max_steps_per_epoch: 500   # an "epoch" here is 500 pairs, then validation on every val pair
-  grad_clip: null
-  num_workers: 0           # DataLoader workers that build the pyramids beside the network
-  hard_match_every: 10     # hard-match inlier ratio (Soft2Hard + Hungarian) every N steps; 0 = validation only
-  seed: 0
-  deterministic: true   # deterministic torch kernels (CPU index_put is otherwise not), for exact resume
-  device: cpu
   out_dir: training/real_all_rot15
   val_max_pairs: 200        # every val pair (173)
-  init_from: rgm_scene/checkpoints/synthmatch_w16.pt
   val_rotated: false       # its plain val only, for time (the 15-degree folds score 0-4 % rotated)
-  skip_nonfinite_grad: true    # NaN gradients in the edge generator's attention at step 500 (docs/checkpoint.md)

@@ -282,3 +282,25 @@ def test_w32_yaw_config_is_the_heading_run_at_width32_in_half_the_steps():
         {k: v for k, v in dataclasses.asdict(base.train).items() if k not in run}
     assert (w32.head, w32.loss, w32.matching, w32.data) == (base.head, base.loss, base.matching, base.data)
     assert w32.data.augment.rotation_sampling == "yaw"
+
+
+def test_v025_config_is_the_width32_default_one_octave_finer():
+    """configs/synthmatch_w32_v025.yaml: configs/synthmatch_w32.yaml at the paper's 0.025 m first
+    voxel, every metric radius tied to the node spacing halved with it, fine-tuned from the shipped
+    width-32 checkpoint (same weights: KPConv radii are in voxels)."""
+    import dataclasses
+
+    fine, base = (load_config(CONFIGS / f"synthmatch_{s}.yaml") for s in ("w32_v025", "w32"))
+    assert fine.backbone.first_subsampling_dl == fine.data.voxel_size == 0.025
+    assert dataclasses.replace(fine.backbone, first_subsampling_dl=0.05) == base.backbone
+    assert dataclasses.replace(fine.loss, gt_match_radius=0.3, ignore_radius=0.3) == base.loss
+    assert (fine.loss.gt_match_radius, fine.loss.ignore_radius) == (0.15, 0.15)
+    assert dataclasses.replace(fine.matching, ransac_distance=0.1) == base.matching
+    # a real fragment holds up to ~30k points at 0.025 m: the cap must not thin the finer grid
+    assert dataclasses.replace(fine.data, voxel_size=0.05, max_points=20000) == base.data
+    assert fine.data.max_points >= 40000
+    assert fine.head == base.head
+    assert (fine.train.lr, fine.train.init_from) == (1e-4, "rgm_scene/checkpoints/synthmatch.pt")
+    run = {"lr", "epochs", "milestones", "lr_gamma", "out_dir", "init_from"}
+    assert {k: v for k, v in dataclasses.asdict(fine.train).items() if k not in run} == \
+        {k: v for k, v in dataclasses.asdict(base.train).items() if k not in run}

@@ -237,16 +237,16 @@ def test_width32_config_is_the_shipped_one_wider_and_longer():
 
 
 @pytest.mark.parametrize("fold, size", [("A", 1372), ("B", 1287)])
-def test_mix_configs_are_the_rot15_runs_with_as_many_synthmatch_pairs(fold, size):
-    """configs/real_fold_<F>_rot15_mix.yaml: the 15-degree fold run plus SynthMatch training pairs,
-    as many as the fold has real ones, so the two runs compare the mix alone."""
+def test_mix_configs_are_the_w32_runs_with_as_many_synthmatch_pairs(fold, size):
+    """configs/real_fold_<F>_w32_mix.yaml: the shipped width-32 fold run plus SynthMatch training
+    pairs, as many as the fold has real ones, so the two runs compare the mix alone."""
     import dataclasses
 
-    mix, base = (load_config(CONFIGS / f"real_fold_{fold}_rot15{s}.yaml") for s in ("_mix", ""))
+    mix, base = (load_config(CONFIGS / f"real_fold_{fold}_w32{s}.yaml") for s in ("_mix", ""))
     assert (mix.data.mix_root, mix.data.mix_list, mix.data.mix_max_pairs) == ("data/synthmatch", None, size)
     assert dataclasses.replace(mix.data, mix_root=None, mix_max_pairs=None) == base.data
     assert dataclasses.replace(mix.train, out_dir=base.train.out_dir) == base.train
-    assert mix.train.out_dir == f"training/real_fold_{fold}_rot15_mix"
+    assert mix.train.out_dir == f"training/real_fold_{fold}_w32_mix"
     assert (mix.backbone, mix.head, mix.loss, mix.matching) == (base.backbone, base.head, base.loss, base.matching)
 
 

@@ -565,3 +565,14 @@ def load_config(path, overrides: Optional[dict] = None, rgm: bool = True) -> Con
 
 def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
+
+
+def flat_keys(d: dict, prefix: str = "") -> dict:
+    """A nested config dict as {"section.key": value} (nested sections too: "data.augment.noise_std")."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flat_keys(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out

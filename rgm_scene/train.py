@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint, load_model_weights, save_checkpoint
-from rgm_scene.config import Config, MatchingConfig, to_dict
+from rgm_scene.config import Config, MatchingConfig, flat_keys, to_dict
 from rgm_scene.data.mixed import MixedPairs, mix_subset
 from rgm_scene.data.threedmatch import PairDataset, load_pair_list
 from rgm_scene.logs import bar_disable
@@ -148,21 +148,11 @@ RESUME_MAY_CHANGE = ("train.epochs", "train.device", "train.num_workers", "train
 RESUME_MAY_MOVE = ("train.init_from",)
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[prefix + k] = v
-    return out
-
-
 def resume_config_changes(ckpt: dict, cfg: Config, path="checkpoint") -> List[str]:
     """'key: stored -> new' for every config key, outside RESUME_MAY_CHANGE, on which ``cfg``
     differs from the config stored in a training checkpoint (with its legacy keys filled in)."""
-    old = _flat(to_dict(config_from_checkpoint(ckpt, path)))
-    new = _flat(to_dict(cfg))
+    old = flat_keys(to_dict(config_from_checkpoint(ckpt, path)))
+    new = flat_keys(to_dict(cfg))
     return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new))
             if k not in RESUME_MAY_CHANGE and old.get(k) != new.get(k)
             and not (k in RESUME_MAY_MOVE and old.get(k) is not None and new.get(k) is not None)]

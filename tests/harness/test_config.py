@@ -285,16 +285,6 @@ def test_overrides_from_section_key_value(tmp_path):
 
 # --- base: a config file that names the file it changes ---------------------------------------------
 
-def _leaves(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_leaves(v, prefix + k + "."))
-        else:
-            out[prefix + k] = v
-    return out
-
-
 def test_base_chain_is_the_base_with_the_variants_keys(tmp_path):
     """A two-level chain gives exactly what load_config's overrides give on the root file: nested
     keys merge (data.augment keeps its other keys), a list replaces a list."""
@@ -338,14 +328,14 @@ def test_bad_base_is_a_one_line_error(tmp_path, text, words):
 def test_shipped_variants_state_only_what_they_change():
     """Each shipped config with a base sets only keys whose value differs from its base's, so the
     file reads as the list of its differences (a copied key that matches the base is noise)."""
-    from rgm_scene.config import read_config_dict
+    from rgm_scene.config import flat_keys, read_config_dict
 
-    variants = [p for p in sorted(CONFIGS.glob("*.yaml")) if "base" in (yaml.safe_load(p.read_text()) or {})]
+    files = {p: yaml.safe_load(p.read_text()) or {} for p in sorted(CONFIGS.glob("*.yaml"))}
+    variants = {p: own for p, own in files.items() if "base" in own}
     assert len(variants) >= 10
-    for path in variants:
-        own = yaml.safe_load(path.read_text())
-        base = _leaves(read_config_dict(path.parent / own.pop("base")))
-        for key, value in _leaves(own).items():
+    for path, own in variants.items():
+        base = flat_keys(read_config_dict(path.parent / own.pop("base")))
+        for key, value in flat_keys(own).items():
             assert key in base, f"{path.name}: {key} is not a key of its base"
             assert value != base[key], f"{path.name}: {key} = {value!r} is its base's value already"
         load_config(path)

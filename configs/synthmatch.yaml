@@ -22,6 +22,7 @@ backbone:
   # radius neighbours of the pyramid: auto = Numba for a CPU model, pykeops (else torch) beside a
   # CUDA one (kpconv.neighbors.resolve_backend) | numba | torch | keops; the same tables from each
   neighbor_backend: auto
+  local_frames: false     # true: KPConv offsets in per-point local frames, rotation-invariant (beyond the paper)
   architecture: [simple, resnetb, resnetb_strided, resnetb, resnetb, resnetb_strided, resnetb, resnetb,
                  resnetb_strided, resnetb, resnetb, nearest_upsample, unary]
 head:

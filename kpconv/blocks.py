@@ -228,16 +228,18 @@ class SimpleBlock(nn.Module):
 
     def __init__(self, in_dim: int, out_dim: int, level: int, radius: float, sigma: float,
                  num_kernel_points: int = 15, norm: Optional[str] = "instance", groups: int = 32,
-                 strided: bool = False, cpu_kernels: bool = True, two_pass_norm: bool = True):
+                 strided: bool = False, cpu_kernels: bool = True, two_pass_norm: bool = True,
+                 local_frames: bool = False):
         super().__init__()
         self.level, self.strided = level, strided
-        self.conv = KPConv(in_dim, out_dim, radius, sigma, num_kernel_points, cpu_kernels=cpu_kernels)
+        self.conv = KPConv(in_dim, out_dim, radius, sigma, num_kernel_points, cpu_kernels=cpu_kernels,
+                           local_frames=local_frames)
         self.norm = Norm(norm, out_dim, groups, two_pass_norm)
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
 
     def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None):
         q, s, nb, out_len = _conv_context(pyramid, self.level, self.strided)
-        return self.act(self.norm(self.conv(q, s, nb, x, cache), out_len))
+        return self.act(self.norm(self.conv(q, s, nb, x, cache, out_len), out_len))
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -246,12 +248,14 @@ class ResnetBottleneckBlock(nn.Module):
 
     def __init__(self, in_dim: int, out_dim: int, level: int, radius: float, sigma: float,
                  num_kernel_points: int = 15, norm: Optional[str] = "instance", groups: int = 32,
-                 strided: bool = False, cpu_kernels: bool = True, two_pass_norm: bool = True):
+                 strided: bool = False, cpu_kernels: bool = True, two_pass_norm: bool = True,
+                 local_frames: bool = False):
         super().__init__()
         self.level, self.strided, self.cpu_kernels = level, strided, bool(cpu_kernels)
         mid = max(1, out_dim // 4)
         self.unary1 = UnaryBlock(in_dim, mid, level, norm, groups, two_pass_norm=two_pass_norm)
-        self.conv = KPConv(mid, mid, radius, sigma, num_kernel_points, cpu_kernels=cpu_kernels)
+        self.conv = KPConv(mid, mid, radius, sigma, num_kernel_points, cpu_kernels=cpu_kernels,
+                           local_frames=local_frames)
         self.conv_norm = Norm(norm, mid, groups, two_pass_norm)
         out_level = level + 1 if strided else level
         self.unary2 = UnaryBlock(mid, out_dim, out_level, norm, groups, activation=False, two_pass_norm=two_pass_norm)
@@ -263,7 +267,7 @@ class ResnetBottleneckBlock(nn.Module):
     def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None):
         q, s, nb, out_len = _conv_context(pyramid, self.level, self.strided)
         y = self.unary1(x, pyramid)
-        y = self.act(self.conv_norm(self.conv(q, s, nb, y, cache), out_len))
+        y = self.act(self.conv_norm(self.conv(q, s, nb, y, cache, out_len), out_len))
         y = self.unary2(y, pyramid)
         sc = max_pool(x, nb, self.cpu_kernels) if self.strided else x
         if self.shortcut is not None:

@@ -32,6 +32,10 @@ class KPFCNConfig:
     # a CPU model, pykeops (else torch brute force) beside a CUDA one. Every backend gives the same
     # tables (see kpconv.neighbors), so this is a speed setting, not part of the architecture.
     neighbor_backend: str = "auto"
+    # Beyond the paper: each KPConv reads its neighbours' offsets in the query's local frame
+    # (kpconv.local_frames), so the features no longer depend on the scan's orientation. Part of
+    # the architecture: weights trained with one setting are meaningless under the other.
+    local_frames: bool = False
     architecture: List[str] = field(default_factory=lambda: [
         "simple", "resnetb",
         "resnetb_strided", "resnetb", "resnetb",

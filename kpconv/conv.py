@@ -38,6 +38,7 @@ from torch.autograd.function import once_differentiable
 
 from kpconv import cpu_kernels as _cpu
 from kpconv.kernel_points import kernel_points as _kernel_points
+from kpconv.local_frames import local_frames
 
 # Bound on the elements of one chunk's (n, H, max(K, C_in)) temporaries, so a 40k-point level at
 # full width stays within a few hundred MB of working memory on CPU.
@@ -125,7 +126,7 @@ class Influence:
         return self._reverse
 
 
-def _influence_torch(q_points, s_points, neighbors, kp, sigma, dtype):
+def _influence_torch(q_points, s_points, neighbors, kp, sigma, dtype, frames=None):
     nq, h = neighbors.shape
     k = kp.shape[0]
     s_pad = torch.cat([s_points.to(dtype), s_points.new_full((1, 3), _FAR).to(dtype)], 0)
@@ -135,7 +136,10 @@ def _influence_torch(q_points, s_points, neighbors, kp, sigma, dtype):
     parts = []
     for start in range(0, nq, chunk):
         inds = neighbors[start:start + chunk]
-        rel = (s_pad[inds] - q_points[start:start + chunk].to(dtype)[:, None, :]).reshape(-1, 3)
+        rel = s_pad[inds] - q_points[start:start + chunk].to(dtype)[:, None, :]
+        if frames is not None:
+            rel = torch.einsum("nij,nhj->nhi", frames[start:start + chunk].to(dtype), rel)
+        rel = rel.reshape(-1, 3)
         # ||rel - k||^2 = |rel|^2 - 2 rel.k + |k|^2: no (n,H,K,3) temporary; then the influence
         # max(0, 1 - d / sigma) in place, one (n*H, K) buffer in all.
         infl = torch.addmm((rel * rel).sum(1, keepdim=True), rel, kp.T, alpha=-2.0).add_(kp_sq)
@@ -147,14 +151,19 @@ def _influence_torch(q_points, s_points, neighbors, kp, sigma, dtype):
 @torch.no_grad()
 def kpconv_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor,
                      kernel_points: torch.Tensor, sigma: float, dtype: torch.dtype = torch.float32,
-                     cpu_kernels: bool = True) -> Influence:
+                     cpu_kernels: bool = True, frames: Optional[torch.Tensor] = None) -> Influence:
     """Influence weights max(0, 1 - ||(s_j - q_i) - k_m|| / sigma) of every (query, neighbour slot,
     kernel point), shadow slots 0, and the real-neighbour counts.
 
     q_points (Nq,3), s_points (Ns,3), kernel_points (K,3) metres; neighbors (Nq,H) int64 into
-    s_points, shadow = Ns; sigma metres. -> Influence with weights (Nq,H,K) in `dtype`.
+    s_points, shadow = Ns; sigma metres; frames: None, or (Nq,3,3) per-query frames
+    (kpconv.local_frames), the offset then read as frames[i] @ (s_j - q_i).
+    -> Influence with weights (Nq,H,K) in `dtype`.
     """
     _check_geometry(q_points, s_points, neighbors, kernel_points, sigma)
+    if frames is not None and (not isinstance(frames, torch.Tensor) or frames.shape != (q_points.shape[0], 3, 3)):
+        raise ValueError(f"frames must be a ({q_points.shape[0]}, 3, 3) tensor, got "
+                         f"{tuple(frames.shape) if isinstance(frames, torch.Tensor) else type(frames).__name__}")
     nq, h = neighbors.shape
     k = kernel_points.shape[0]
     ns = s_points.shape[0]
@@ -164,7 +173,9 @@ def kpconv_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: 
         # Two passes over the coordinates (count, then fill the positive weights): cheaper than
         # storing the dense table, two thirds zeros, and compressing it.
         args = (q_points.contiguous().numpy(), s_points.contiguous().numpy(), neighbors.numpy(),
-                np.ascontiguousarray(kernel_points.detach().cpu().double().numpy().T), float(sigma))
+                np.ascontiguousarray(kernel_points.detach().cpu().double().numpy().T), float(sigma),
+                np.ascontiguousarray(frames.detach().cpu().double().numpy()) if frames is not None
+                else np.zeros((1, 3, 3)), frames is not None)
         slot_offsets = np.zeros(nq * h + 1, np.int64)
         kernel_index = np.empty(0, np.int16 if k < 2 ** 15 else np.int64)
         values = np.empty(0, _NUMPY_DTYPES[dtype])
@@ -178,7 +189,7 @@ def kpconv_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: 
     if nq == 0 or h == 0:
         weights = q_points.new_zeros((nq, h, k), dtype=dtype)
     else:
-        weights = _influence_torch(q_points, s_points, neighbors, kernel_points, sigma, dtype)
+        weights = _influence_torch(q_points, s_points, neighbors, kernel_points, sigma, dtype, frames)
     return Influence(neighbors, counts, ns, k, dtype, weights=weights)
 
 
@@ -192,16 +203,28 @@ class InfluenceCache:
 
     def __init__(self):
         self._entries = {}
+        self._frames = {}
         self.computed = 0      # number of influences computed (the rest were shared)
 
+    def frames(self, q_points, s_points, neighbors, q_lengths, cpu_kernels: bool = True) -> torch.Tensor:
+        """kpconv.local_frames.local_frames of these inputs, computed on first request."""
+        key = (id(q_points), id(s_points), id(neighbors))
+        entry = self._frames.get(key)
+        if entry is None or entry[0] is not q_points or entry[1] is not s_points or entry[2] is not neighbors:
+            entry = (q_points, s_points, neighbors, local_frames(q_points, s_points, neighbors, q_lengths, cpu_kernels))
+            self._frames[key] = entry
+        return entry[3]
+
     def get(self, q_points, s_points, neighbors, kernel_points, sigma: float, dtype,
-            cpu_kernels: bool = True) -> Influence:
-        """The Influence of these inputs (arguments as kpconv_influence), computed on first request."""
+            cpu_kernels: bool = True, q_lengths: Optional[torch.Tensor] = None) -> Influence:
+        """The Influence of these inputs (arguments as kpconv_influence), computed on first request;
+        with q_lengths, in the queries' local frames (the frames shared alike)."""
         key = (id(q_points), id(s_points), id(neighbors), tuple(kernel_points.detach().flatten().tolist()),
-               float(sigma), dtype, bool(cpu_kernels))
+               float(sigma), dtype, bool(cpu_kernels), q_lengths is not None)
         entry = self._entries.get(key)
         if entry is None or entry[0] is not q_points or entry[1] is not s_points or entry[2] is not neighbors:
-            infl = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels)
+            frames = None if q_lengths is None else self.frames(q_points, s_points, neighbors, q_lengths, cpu_kernels)
+            infl = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames)
             entry = (q_points, s_points, neighbors, infl)
             self._entries[key] = entry
             self.computed += 1
@@ -232,20 +255,22 @@ class _ContractCPU(torch.autograd.Function):
 
 def kpconv(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor, s_feats: torch.Tensor,
            kernel_points: torch.Tensor, weight: torch.Tensor, sigma: float, average: bool = True,
-           influence: Optional[Influence] = None, cpu_kernels: bool = True) -> torch.Tensor:
+           influence: Optional[Influence] = None, cpu_kernels: bool = True,
+           frames: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Rigid KPConv.
 
     q_points (Nq,3), s_points (Ns,3) metres; neighbors (Nq,H) int64 into s_points, shadow = Ns;
     s_feats (Ns,C_in); kernel_points (K,3) metres (already scaled by the radius); weight (K,C_in,C_out);
     sigma metres. influence: precomputed kpconv_influence of these inputs in s_feats' dtype
-    (InfluenceCache), else computed here. cpu_kernels: the Numba path for CPU tensors.
+    (InfluenceCache), else computed here (in `frames`, (Nq,3,3) per-query local frames, if given).
+    cpu_kernels: the Numba path for CPU tensors.
     -> (Nq, C_out), dtype of s_feats.
     """
     _check_tensors(q_points=(q_points, 2), s_points=(s_points, 2), neighbors=(neighbors, 2),
                    s_feats=(s_feats, 2), kernel_points=(kernel_points, 2), weight=(weight, 3))
     dtype = s_feats.dtype
     if influence is None:  # validates the geometry (the cache did, when it computed `influence`)
-        influence = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels)
+        influence = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames)
     _check_features(s_points, s_feats, kernel_points, weight)
     if influence.shape != (*neighbors.shape, kernel_points.shape[0]) or influence.dtype != dtype:
         raise ValueError(f"influence of shape {influence.shape} ({influence.dtype}) does not "
@@ -277,10 +302,13 @@ class KPConv(nn.Module):
 
     radius and sigma in metres (for KPFCN level l: radius = conv_radius*dl_l, sigma = KP_extent*dl_l).
     cpu_kernels: use the Numba kernels for CPU tensors (False: torch ops everywhere).
+    local_frames: read each query's neighbour offsets in its local frame (kpconv.local_frames), which
+    makes the layer invariant to a rigid motion of its input; forward then needs q_lengths.
     """
 
     def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float,
-                 num_kernel_points: int = 15, average: bool = True, cpu_kernels: bool = True):
+                 num_kernel_points: int = 15, average: bool = True, cpu_kernels: bool = True,
+                 local_frames: bool = False):
         super().__init__()
         for name, v in (("in_channels", in_channels), ("out_channels", out_channels)):
             if not isinstance(v, int) or v < 1:
@@ -289,7 +317,7 @@ class KPConv(nn.Module):
             raise ValueError(f"sigma must be > 0, got {sigma!r}")
         self.in_channels, self.out_channels = in_channels, out_channels
         self.radius, self.sigma, self.average = float(radius), float(sigma), bool(average)
-        self.cpu_kernels = bool(cpu_kernels)
+        self.cpu_kernels, self.local_frames = bool(cpu_kernels), bool(local_frames)
         self.register_buffer("kernel_points", torch.from_numpy(np.array(_kernel_points(num_kernel_points, radius))))
         self.weight = nn.Parameter(torch.empty(num_kernel_points, in_channels, out_channels))
         self.reset_parameters()
@@ -299,14 +327,21 @@ class KPConv(nn.Module):
         bound = 1.0 / math.sqrt(self.in_channels)
         nn.init.uniform_(self.weight, -bound, bound)
 
-    def forward(self, q_points, s_points, neighbors, s_feats, cache: Optional[InfluenceCache] = None):
-        infl = None
+    def forward(self, q_points, s_points, neighbors, s_feats, cache: Optional[InfluenceCache] = None,
+                q_lengths: Optional[torch.Tensor] = None):
+        """q_lengths (B,) int64: the queries' batch lengths, needed (and only read) with local_frames."""
+        if self.local_frames and q_lengths is None:
+            raise ValueError("a KPConv with local_frames needs q_lengths (the queries' batch lengths)")
+        lengths = q_lengths if self.local_frames else None
+        infl, frames = None, None
         if cache is not None:
             infl = cache.get(q_points, s_points, neighbors, self.kernel_points, self.sigma, s_feats.dtype,
-                             self.cpu_kernels)
+                             self.cpu_kernels, lengths)
+        elif lengths is not None:
+            frames = local_frames(q_points, s_points, neighbors, lengths, self.cpu_kernels)
         return kpconv(q_points, s_points, neighbors, s_feats, self.kernel_points, self.weight,
-                      self.sigma, self.average, influence=infl, cpu_kernels=self.cpu_kernels)
+                      self.sigma, self.average, influence=infl, cpu_kernels=self.cpu_kernels, frames=frames)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, K={self.weight.shape[0]}, radius={self.radius:g}, "
-                f"sigma={self.sigma:g}, average={self.average}")
+                f"sigma={self.sigma:g}, average={self.average}" + (", local_frames" if self.local_frames else ""))

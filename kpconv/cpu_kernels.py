@@ -29,8 +29,8 @@ _CHUNK = 64  # queries per parallel task of the influence kernels
 
 
 @nb.njit(cache=True)
-def _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, fill, slot_offsets, kernel_index,
-                     weights):
+def _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, fill, slot_offsets,
+                     kernel_index, weights):
     """Queries [ch*_CHUNK, (ch+1)*_CHUNK) of influence_kernel. Serial on purpose: its buffer must
     not live inside a prange body, where Numba may hoist or share an allocation between threads."""
     nq, h = neighbors.shape
@@ -53,6 +53,10 @@ def _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, fill, s
             rx = np.float64(s_points[idx, 0]) - qx
             ry = np.float64(s_points[idx, 1]) - qy
             rz = np.float64(s_points[idx, 2]) - qz
+            if use_frames:  # the offset in query i's local frame (rows of frames[i])
+                rx, ry, rz = (frames[i, 0, 0] * rx + frames[i, 0, 1] * ry + frames[i, 0, 2] * rz,
+                              frames[i, 1, 0] * rx + frames[i, 1, 1] * ry + frames[i, 1, 2] * rz,
+                              frames[i, 2, 0] * rx + frames[i, 2, 1] * ry + frames[i, 2, 2] * rz)
             for m in range(k):  # contiguous over m: vectorised
                 dx = rx - kx[m]
                 dy = ry - ky[m]
@@ -79,11 +83,14 @@ def _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, fill, s
 
 
 @nb.njit(parallel=True, cache=True)
-def influence_kernel(q_points, s_points, neighbors, kernel_t, sigma, fill, slot_offsets, kernel_index, weights):
+def influence_kernel(q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, fill, slot_offsets,
+                     kernel_index, weights):
     """Sparse linear KPConv influence max(0, 1 - ||(s_j - q_i) - k_m|| / sigma), in two calls.
 
     q_points (Nq, 3), s_points (Ns, 3) metres; kernel_t (3, K) float64 kernel points (transposed);
-    neighbors (Nq, H) int64, shadow = Ns. fill=False: slot_offsets[p + 1] = number of kernel points
+    neighbors (Nq, H) int64, shadow = Ns. use_frames: the offset is first expressed in query i's
+    frame, frames[i] @ (s_j - q_i) with frames (Nq, 3, 3) float64 (kpconv.local_frames); otherwise
+    frames is not read (any float64 (1, 3, 3) array). fill=False: slot_offsets[p + 1] = number of kernel points
     closer than sigma to the neighbour in slot p = i*H + h (0 for a shadow); the caller cumulates
     them into offsets (slot_offsets[0] = 0). fill=True: writes, for each slot, its entries t in
     [slot_offsets[p], slot_offsets[p + 1]): kernel point kernel_index[t] (ascending) and weight
@@ -93,8 +100,8 @@ def influence_kernel(q_points, s_points, neighbors, kernel_t, sigma, fill, slot_
     """
     nchunks = (neighbors.shape[0] + _CHUNK - 1) // _CHUNK
     for ch in nb.prange(nchunks):
-        _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, fill, slot_offsets, kernel_index,
-                         weights)
+        _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, fill, slot_offsets,
+                         kernel_index, weights)
 
 
 @nb.njit(parallel=True, cache=True)
@@ -211,3 +218,103 @@ def max_pool_backward(grad, arg, out):
             a = arg[r, ch]
             if a >= 0:
                 out[a, ch] += grad[r, ch]
+
+
+@nb.njit(cache=True)
+def _sym3_eigen(a, v):
+    """Cyclic Jacobi on the symmetric 3x3 a (overwritten: its diagonal ends as the eigenvalues);
+    v (3, 3) receives the eigenvectors as columns. Converges to the float64 rounding in a few sweeps."""
+    for r in range(3):
+        for c in range(3):
+            v[r, c] = 1.0 if r == c else 0.0
+    for _ in range(32):
+        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+        if off <= 1e-32 * (a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]):
+            return
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            if a[p, q] == 0.0:
+                continue
+            theta = (a[q, q] - a[p, p]) / (2.0 * a[p, q])
+            t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+            if theta < 0:
+                t = -t
+            c = 1.0 / math.sqrt(t * t + 1.0)
+            s = t * c
+            for k in range(3):  # a <- a J (columns p, q), then J^T a (rows p, q); v <- v J
+                akp, akq = a[k, p], a[k, q]
+                a[k, p], a[k, q] = c * akp - s * akq, s * akp + c * akq
+            for k in range(3):
+                apk, aqk = a[p, k], a[q, k]
+                a[p, k], a[q, k] = c * apk - s * aqk, s * apk + c * aqk
+            for k in range(3):
+                vkp, vkq = v[k, p], v[k, q]
+                v[k, p], v[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+
+
+@nb.njit(cache=True)
+def _frames_chunk(ch, q_points, s_points, neighbors, centroids, frames):
+    """Queries [ch*_CHUNK, (ch+1)*_CHUNK) of local_frames_kernel (serial, for its buffers)."""
+    nq, h = neighbors.shape
+    ns = s_points.shape[0]
+    cov = np.empty((3, 3), np.float64)
+    vec = np.empty((3, 3), np.float64)
+    for i in range(ch * _CHUNK, min(nq, (ch + 1) * _CHUNK)):
+        qx, qy, qz = np.float64(q_points[i, 0]), np.float64(q_points[i, 1]), np.float64(q_points[i, 2])
+        cov[:, :] = 0.0
+        mx = my = mz = 0.0
+        n = 0
+        nonzero = False
+        for j in range(h):
+            idx = neighbors[i, j]
+            if idx >= ns:
+                continue
+            rx = np.float64(s_points[idx, 0]) - qx
+            ry = np.float64(s_points[idx, 1]) - qy
+            rz = np.float64(s_points[idx, 2]) - qz
+            nonzero = nonzero or rx != 0.0 or ry != 0.0 or rz != 0.0
+            n += 1
+            mx += rx
+            my += ry
+            mz += rz
+            cov[0, 0] += rx * rx
+            cov[0, 1] += rx * ry
+            cov[0, 2] += rx * rz
+            cov[1, 1] += ry * ry
+            cov[1, 2] += ry * rz
+            cov[2, 2] += rz * rz
+        for r in range(3):
+            for c in range(3):
+                frames[i, r, c] = 1.0 if r == c else 0.0
+        if not nonzero:
+            continue
+        cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]
+        for r in range(3):
+            for c in range(3):
+                cov[r, c] /= n
+        _sym3_eigen(cov, vec)
+        lo, hi = 0, 0
+        for k in range(1, 3):
+            if cov[k, k] < cov[lo, lo]:
+                lo = k
+            if cov[k, k] >= cov[hi, hi]:
+                hi = k
+        if lo == hi:  # all three equal: any two distinct axes
+            hi = (lo + 1) % 3
+        zx, zy, zz = vec[0, lo], vec[1, lo], vec[2, lo]
+        if (centroids[i, 0] - qx) * zx + (centroids[i, 1] - qy) * zy + (centroids[i, 2] - qz) * zz < 0:
+            zx, zy, zz = -zx, -zy, -zz
+        xx, xy, xz = vec[0, hi], vec[1, hi], vec[2, hi]
+        if mx * xx + my * xy + mz * xz < 0:
+            xx, xy, xz = -xx, -xy, -xz
+        frames[i, 0, 0], frames[i, 0, 1], frames[i, 0, 2] = xx, xy, xz
+        frames[i, 1, 0], frames[i, 1, 1], frames[i, 1, 2] = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+        frames[i, 2, 0], frames[i, 2, 1], frames[i, 2, 2] = zx, zy, zz
+
+
+@nb.njit(parallel=True, cache=True)
+def local_frames_kernel(q_points, s_points, neighbors, centroids, frames):
+    """kpconv.local_frames.local_frames on CPU: frames (Nq, 3, 3) float64 written row-wise (x, y, z)
+    from the real neighbours' offsets; centroids (Nq, 3) float64, each query's cloud centroid."""
+    nchunks = (neighbors.shape[0] + _CHUNK - 1) // _CHUNK
+    for ch in nb.prange(nchunks):
+        _frames_chunk(ch, q_points, s_points, neighbors, centroids, frames)

@@ -108,7 +108,7 @@ class KPFCN(nn.Module):
             conv_args = dict(radius=cfg.conv_radius * dl, sigma=cfg.kp_extent * dl,
                              num_kernel_points=cfg.num_kernel_points, norm=cfg.norm, groups=cfg.group_norm_groups,
                              strided=st.name.endswith("_strided"), cpu_kernels=cfg.cpu_kernels,
-                             two_pass_norm=cfg.two_pass_norm)
+                             two_pass_norm=cfg.two_pass_norm, local_frames=cfg.local_frames)
             if st.name == "nearest_upsample":
                 blocks.append(NearestUpsampleBlock(st.level_out))
             elif st.name == "unary":

@@ -394,6 +394,7 @@ def from_dict(cls, data: dict, prefix: str = "", require_all: bool = False):
 # What a stored config written before a key existed meant by its absence: the values that
 # reproduce the behaviour the checkpoint was trained and benchmarked with.
 LEGACY_DEFAULTS = {
+    "backbone": {"local_frames": False},
     "head": {"sinkhorn_slack": "ot"},
     "loss": {"supervise_slack": True, "ignore_radius": 0.0},
     "matching": {"min_score": 0.0},

@@ -158,13 +158,21 @@ def resume_config_changes(ckpt: dict, cfg: Config, path="checkpoint") -> List[st
             and not (k in RESUME_MAY_MOVE and old.get(k) is not None and new.get(k) is not None)]
 
 
-def init_weights(model: torch.nn.Module, path, device) -> None:
+def init_weights(model: torch.nn.Module, path, device, cfg: Optional[Config] = None) -> None:
     """Load the weights of checkpoint ``path`` into ``model`` (fine-tuning); the checkpoint must be of
-    the same architecture (a mismatch names the first tensor). Its optimiser state is not used."""
+    the same architecture (a mismatch names the first tensor), and, given the run's cfg, of the same
+    backbone.local_frames (no tensor tells the two apart, but their weights read offsets in other
+    axes). Its optimiser state is not used."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"train.init_from: checkpoint not found: {path}")
-    load_model_weights(model, load_checkpoint(path, map_location=device), path)
+    ckpt = load_checkpoint(path, map_location=device)
+    if cfg is not None:
+        have = config_from_checkpoint(ckpt, path).backbone.local_frames
+        if have != cfg.backbone.local_frames:
+            raise ValueError(f"train.init_from: {path} was trained with backbone.local_frames: {str(have).lower()}, "
+                             f"this config has {str(cfg.backbone.local_frames).lower()}")
+    load_model_weights(model, ckpt, path)
 
 
 def start_state(cfg: Config, resume: bool, log: Callable[[str], None]) -> TrainState:
@@ -198,7 +206,7 @@ def start_state(cfg: Config, resume: bool, log: Callable[[str], None]) -> TrainS
     elif resume and rank == 0:
         log(f"--resume: no checkpoint at {ckpt_path}, starting a new run")
     if not (resume and ckpt_path.is_file()) and cfg.train.init_from:
-        init_weights(model, cfg.train.init_from, device)
+        init_weights(model, cfg.train.init_from, device, cfg)
         if rank == 0:
             log(f"weights initialised from {cfg.train.init_from}")
     if world > 1:

@@ -115,7 +115,8 @@ def test_wrong_type_and_value(tmp_path):
 @pytest.mark.parametrize("section,key", [("head", "sinkhorn_slack"), ("loss", "supervise_slack"),
                                          ("loss", "ignore_radius"), ("matching", "min_score"),
                                          ("matching", "refine"), ("matching", "icp_distance_voxels"),
-                                         ("matching", "icp_max_iteration"), ("backbone", "neighbor_backend")])
+                                         ("matching", "icp_max_iteration"), ("backbone", "neighbor_backend"),
+                                         ("backbone", "local_frames")])
 def test_new_keys_are_required_in_yaml(tmp_path, section, key):
     # The legacy values fill in only for stored checkpoint configs, never for a YAML file.
     d = _base()
@@ -339,3 +340,15 @@ def test_shipped_variants_state_only_what_they_change():
             assert key in base, f"{path.name}: {key} is not a key of its base"
             assert value != base[key], f"{path.name}: {key} = {value!r} is its base's value already"
         load_config(path)
+
+
+def test_checkpoints_before_local_frames_load_without_them():
+    """The shipped checkpoints predate backbone.local_frames: they load as the plain KPConv they were
+    trained with (a network in local frames would read their weights wrongly)."""
+    from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint
+    from rgm_scene.paths import default_checkpoint
+
+    path = default_checkpoint()
+    ckpt = load_checkpoint(path)
+    assert "local_frames" not in ckpt["config"]["backbone"]
+    assert config_from_checkpoint(ckpt, path).backbone.local_frames is False

@@ -113,6 +113,11 @@ def test_init_from_loads_the_checkpoint_weights_and_a_missing_one_is_an_error(tm
     bad = load_config(tiny_config_file(tmp_path, root, train={"init_from": str(tmp_path / "none.pt")}))
     with pytest.raises(FileNotFoundError, match="train.init_from"):
         start_state(bad, resume=False, log=lambda *_: None)
+    # the same tensors in local frames would read the offsets in other axes: refused, named
+    framed = load_config(tiny_config_file(tmp_path, root, train={"init_from": str(ckpt)},
+                                          backbone={"local_frames": True}))
+    with pytest.raises(ValueError, match="train.init_from: .* backbone.local_frames: false, this config has true"):
+        start_state(framed, resume=False, log=lambda *_: None)
 
 
 def test_val_rotated_logs_the_rotated_figures(tmp_path, tiny_setup):
@@ -304,3 +309,4 @@ def test_v025_config_is_the_width32_default_one_octave_finer():
     run = {"lr", "epochs", "milestones", "lr_gamma", "out_dir", "init_from"}
     assert {k: v for k, v in dataclasses.asdict(fine.train).items() if k not in run} == \
         {k: v for k, v in dataclasses.asdict(base.train).items() if k not in run}
+

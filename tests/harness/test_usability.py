@@ -231,6 +231,22 @@ def test_perf_kpconv_ops_runs_without_the_shared_data(tmp_path, monkeypatch, cap
     assert len(res["rows"]) == 2 + 2 + 8 and res["kpfcn_forward_s"] is not None
 
 
+def test_perf_local_frames_runs_and_both_paths_agree(tmp_path, monkeypatch, capsys):
+    import json
+
+    monkeypatch.setenv("RGM_SHARED_3DMATCH", str(tmp_path / "no_shared"))
+    bench = load_script("perf_local_frames")
+    out = tmp_path / "frames.json"
+    assert bench.main(["--voxel", "0.2", "--width", "4", "--repeats", "1", "--json", str(out)]) == 0
+    assert "generated room-corner pair" in capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert [r["table"] for r in res["tables"]][:2] == ["neighbours L0", "neighbours L1"] and len(res["tables"]) == 7
+    assert all(r["numba_s"] > 0 and r["torch_s"] > 0 and r["agree"] > 0.95 for r in res["tables"])
+    assert res["forward_plain_s"] > 0 and res["forward_local_frames_s"] > 0
+    with pytest.raises(SystemExit):
+        bench.main(["--voxel", "0"])
+
+
 def test_perf_train_paper_pair_runs_without_the_shared_data(tmp_path, monkeypatch):
     monkeypatch.setenv("RGM_SHARED_3DMATCH", str(tmp_path / "no_shared"))
     perf_train = load_script("perf_train")

@@ -1,0 +1,176 @@
+"""Local reference frames (kpconv.local_frames, KPFCNConfig.local_frames): a hand-worked frame, the
+influence in frames against a naive loop on both paths, and the KPFCN's invariance to turning
+either cloud of a stacked pair (the pyramid turned as it is, so the voxel grid plays no part)."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from kpconv.config import KPFCNConfig
+from kpconv.conv import KPConv, kpconv_influence
+from kpconv.fcn import KPFCN
+from kpconv.kernel_points import kernel_points
+from kpconv.local_frames import cloud_centroids, local_frames
+from kpconv.pyramid import build_pyramid
+
+SMALL = dict(first_subsampling_dl=0.05, first_feats_dim=16, final_feats_dim=32, group_norm_groups=8)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _room_corner(rng, n):
+    """(M, 3) float32 metres: a floor, two walls, a ball and a box, 4 mm of noise."""
+    u = rng.uniform(0, 1, (n, 2))
+    parts = [np.c_[u[:, 0] * 3, u[:, 1] * 2.5, np.zeros(n)],
+             np.c_[u[:, 0] * 3, np.zeros(n), u[:, 1] * 2.2],
+             np.c_[np.zeros(n), u[:, 1] * 2.5, u[:, 0] * 2.2]]
+    v = rng.normal(size=(n // 2, 3))
+    parts.append(v / np.linalg.norm(v, axis=1, keepdims=True) * 0.3 + [1.5, 1.2, 0.5])
+    b = rng.uniform(0, 1, (n // 2, 3))
+    b[np.arange(n // 2), rng.integers(0, 3, n // 2)] = rng.integers(0, 2, n // 2)
+    parts.append(b * [0.6, 0.4, 0.5] + [2.0, 1.6, 0.0])
+    p = np.concatenate(parts)
+    return (p + rng.normal(scale=0.004, size=p.shape)).astype(np.float32)
+
+
+def _turned(pyr, rotations, shifts):
+    """The pyramid with cloud b of every level turned by rotations[b] and moved by shifts[b]."""
+    points = []
+    for x, lengths in zip(pyr.points, pyr.lengths):
+        parts = torch.split(x, lengths.tolist())
+        points.append(torch.cat([p @ r.T + t for p, r, t in zip(parts, rotations, shifts)]))
+    return dataclasses.replace(pyr, points=points)
+
+
+def test_hand_worked_frame():
+    """Offsets in the z = 0 plane, spread most along x, mean on the +x side; the cloud's centroid
+    above the plane makes z = +e_z, below it -e_z (and y follows, a rotation either way)."""
+    s = torch.tensor([[0.0, 0, 0], [0.10, 0.01, 0], [0.06, 0.02, 0], [-0.04, -0.01, 0], [0.0, 0.02, 0]])
+    for side in (1.0, -1.0):
+        q = torch.tensor([[0.0, 0, 0], [0.0, 0, 2 * side]])   # the second query only moves the centroid
+        nb = torch.tensor([[0, 1, 2, 3, 4, 5], [5, 5, 5, 5, 5, 5]])
+        f = local_frames(q, s, nb, torch.tensor([2]))
+        x, y, z = f[0]
+        assert torch.allclose(z, torch.tensor([0.0, 0, side], dtype=torch.float64), atol=1e-9)
+        assert float(x[0]) > 0.95 and abs(float(x[2])) < 1e-9
+        assert torch.allclose(y, torch.cross(z, x, dim=0))
+        assert abs(float(torch.linalg.det(f[0])) - 1.0) < 1e-9
+        # no real neighbour: the identity
+        assert torch.equal(f[1], torch.eye(3, dtype=torch.float64))
+
+
+def test_cloud_centroids_per_batch_element():
+    p = torch.tensor([[0.0, 0, 0], [2, 0, 0], [0, 4, 0]])
+    c = cloud_centroids(p, torch.tensor([2, 1]))
+    assert torch.allclose(c, torch.tensor([[1.0, 0, 0], [1, 0, 0], [0, 4, 0]], dtype=torch.float64))
+    with pytest.raises(ValueError, match="lengths sum to 2"):
+        cloud_centroids(p, torch.tensor([1, 1]))
+
+
+@pytest.mark.parametrize("cpu_kernels", [True, False])
+def test_influence_in_frames_matches_naive_loop(cpu_kernels):
+    rng = np.random.default_rng(3)
+    q = rng.uniform(0, 0.3, (40, 3))
+    s = rng.uniform(0, 0.3, (60, 3))
+    d = np.linalg.norm(q[:, None] - s[None], axis=2)
+    nb = np.argsort(d, 1)[:, :12]
+    nb[d[np.arange(40)[:, None], nb] > 0.1] = len(s)                      # shadows beyond 0.1 m
+    frames = Rotation.random(40, random_state=4).as_matrix()
+    kp = kernel_points(15, 0.1).astype(np.float64)
+    ref = np.zeros(nb.shape + (15,))
+    for i in range(40):
+        for h in range(12):
+            if nb[i, h] < len(s):
+                rel = frames[i] @ (s[nb[i, h]] - q[i])
+                ref[i, h] = np.maximum(0, 1 - np.linalg.norm(rel - kp, axis=1) / 0.08)
+    assert 0.05 < (ref > 0).mean() < 0.9
+    infl = kpconv_influence(torch.from_numpy(q), torch.from_numpy(s), torch.from_numpy(nb), torch.from_numpy(kp),
+                            0.08, torch.float64, cpu_kernels=cpu_kernels, frames=torch.from_numpy(frames))
+    np.testing.assert_allclose(infl.weights.numpy(), ref, atol=1e-12)
+    with pytest.raises(ValueError, match=r"frames must be a \(40, 3, 3\) tensor"):
+        kpconv_influence(torch.from_numpy(q), torch.from_numpy(s), torch.from_numpy(nb), torch.from_numpy(kp),
+                         0.08, frames=torch.eye(3))
+
+
+def test_kpconv_with_frames_needs_lengths():
+    conv = KPConv(2, 3, 0.1, 0.08, local_frames=True)
+    p = torch.rand(5, 3)
+    with pytest.raises(ValueError, match="needs q_lengths"):
+        conv(p, p, torch.zeros((5, 2), dtype=torch.int64), torch.rand(5, 2))
+
+
+@pytest.fixture(scope="module")
+def corner_pyramid():
+    rng = np.random.default_rng(0)
+    a, b = _room_corner(rng, 1500), _room_corner(rng, 1200)[::-1]
+    return build_pyramid(np.concatenate([a, b]), np.array([len(a), len(b)]), num_layers=4, first_dl=0.05,
+                         neighbor_limits=[38, 36, 36, 38])
+
+
+def _features_after_turn(pyr, local, cpu_kernels=True, share_influence=True):
+    rotations = [torch.from_numpy(Rotation.random(random_state=k).as_matrix()).float() for k in (1, 2)]
+    shifts = [torch.tensor([1.0, -2.0, 0.5]), torch.tensor([-3.0, 0.0, 2.0])]
+    cfg = KPFCNConfig(**SMALL, local_frames=local, cpu_kernels=cpu_kernels, share_influence=share_influence)
+    torch.manual_seed(0)
+    net = KPFCN(cfg).eval()
+    with torch.no_grad():
+        return net(pyr), net(_turned(pyr, rotations, shifts))
+
+
+@pytest.mark.parametrize("cpu_kernels,share_influence", [(True, True), (False, False)])
+def test_kpfcn_with_frames_is_invariant_to_turning_each_cloud(corner_pyramid, cpu_kernels, share_influence):
+    a, b = _features_after_turn(corner_pyramid, True, cpu_kernels, share_influence)
+    cos = torch.nn.functional.cosine_similarity(a, b, dim=1)
+    assert float(cos.median()) > 0.99999 and float(cos.min()) > 0.99
+    # the same network without frames: the features follow the orientation
+    a, b = _features_after_turn(corner_pyramid, False, cpu_kernels, share_influence)
+    assert float(torch.nn.functional.cosine_similarity(a, b, dim=1).median()) < 0.9
+
+
+def test_kpfcn_with_frames_on_a_real_pair(real_pair):
+    src, tgt, _ = real_pair
+    pyr = build_pyramid(np.concatenate([src, tgt]), np.array([len(src), len(tgt)]), num_layers=4, first_dl=0.05,
+                        neighbor_limits=[38, 36, 36, 38])
+    a, b = _features_after_turn(pyr, True)
+    cos = torch.nn.functional.cosine_similarity(a, b, dim=1)
+    assert float(cos.median()) > 0.9999 and float(cos.quantile(0.01)) > 0.99
+
+
+def test_jacobi_eigen_matches_numpy():
+    from kpconv.cpu_kernels import _sym3_eigen
+
+    rng = np.random.default_rng(5)
+    for k in range(200):
+        m = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-4, 1)
+        a = m @ m.T if k % 2 else m + m.T                   # semi-definite and indefinite
+        if k % 7 == 0:
+            a[2] = a[:, 2] = 0.0                            # rank-deficient
+        work, vecs = a.copy(), np.empty((3, 3))
+        _sym3_eigen(work, vecs)
+        vals = np.diag(work)
+        np.testing.assert_allclose(np.sort(vals), np.linalg.eigvalsh(a), atol=1e-12 * max(1.0, np.abs(a).max()))
+        np.testing.assert_allclose(vecs.T @ vecs, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(a @ vecs, vecs * vals, atol=1e-10 * max(1.0, np.abs(a).max()))
+
+
+def test_numba_frames_match_torch_eigh(corner_pyramid):
+    """Both paths on every neighbour and pool table of the corner pyramid: the same frames wherever
+    the eigenvalues are apart (each axis is only defined up to its eigenspace)."""
+    pyr = corner_pyramid
+    tables = [(pyr.points[l], pyr.points[l], pyr.neighbors[l], pyr.lengths[l]) for l in range(4)]
+    tables += [(pyr.points[l + 1], pyr.points[l], pyr.pools[l], pyr.lengths[l + 1]) for l in range(3)]
+    for q, s, nb, lengths in tables:
+        a = local_frames(q, s, nb, lengths, cpu_kernels=True)
+        b = local_frames(q, s, nb, lengths, cpu_kernels=False)
+        assert a.shape == b.shape == (q.shape[0], 3, 3) and a.dtype == b.dtype == torch.float64
+        agree = (a - b).abs().amax((1, 2)) < 1e-6
+        assert float(agree.float().mean()) > 0.995
+        np.testing.assert_allclose(torch.linalg.det(a).numpy(), 1.0, atol=1e-9)

@@ -113,3 +113,4 @@ train:
   init_from: null          # a checkpoint of the same architecture to fine-tune from
   val_rotated: true        # also validate on a seeded SO(3)-rotated copy of the val pairs
   skip_nonfinite_grad: false   # true: a step with NaN / inf gradients is skipped and counted
+  keep_epoch_weights: false   # true: every validated epoch's weights in <out_dir>/epochs/step_<step>.pt

@@ -116,3 +116,4 @@ train:
   init_from: rgm_scene/checkpoints/synthmatch_w16.pt
   val_rotated: true
   skip_nonfinite_grad: true    # NaN gradients in the edge generator's attention at step 500 (docs/checkpoint.md)
+  keep_epoch_weights: false   # true: every validated epoch's weights in <out_dir>/epochs/step_<step>.pt

@@ -106,11 +106,14 @@ def load_model_weights(model: torch.nn.Module, ckpt: dict, path="checkpoint") ->
     model.load_state_dict(state)
 
 
+def inference_payload(ckpt: dict) -> dict:
+    """A training checkpoint's entries without its optimiser and scheduler state (and format tag)."""
+    return {k: v for k, v in ckpt.items() if k not in ("format", "optimizer", "scheduler")}
+
+
 def export_for_inference(src, dst) -> None:
     """Copy a training checkpoint without its optimiser state (what the repository ships)."""
-    ckpt = load_checkpoint(src)
-    keep = {k: v for k, v in ckpt.items() if k not in ("format", "optimizer", "scheduler")}
-    save_checkpoint(dst, keep)
+    save_checkpoint(dst, inference_payload(load_checkpoint(src)))
 
 
 def trained_scenes(checkpoint) -> list:

@@ -218,6 +218,10 @@ class TrainConfig:
     # a step whose gradients hold NaN or inf (the loss itself finite) is skipped and counted in the
     # epoch's log row (skipped_steps) instead of stopping the run; off: such a step is an error
     skip_nonfinite_grad: bool = False
+    # each validated epoch's weights, exported for inference (no optimiser), kept as
+    # <out_dir>/epochs/step_<step>.pt, so the epoch that a stopping rule by val RR picks can be
+    # scored; best.pt keeps the epoch of the lowest val loss only
+    keep_epoch_weights: bool = False
 
 
 @dataclass
@@ -395,6 +399,7 @@ def from_dict(cls, data: dict, prefix: str = "", require_all: bool = False):
 # reproduce the behaviour the checkpoint was trained and benchmarked with.
 LEGACY_DEFAULTS = {
     "backbone": {"local_frames": False},
+    "train": {"keep_epoch_weights": False},
     "head": {"sinkhorn_slack": "ot"},
     "loss": {"supervise_slack": True, "ignore_radius": 0.0},
     "matching": {"min_score": 0.0},

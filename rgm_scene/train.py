@@ -21,7 +21,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint, load_model_weights, save_checkpoint
+from rgm_scene.checkpoint import (config_from_checkpoint, inference_payload, load_checkpoint, load_model_weights,
+                                  save_checkpoint)
 from rgm_scene.config import Config, MatchingConfig, flat_keys, to_dict
 from rgm_scene.data.mixed import MixedPairs, mix_subset
 from rgm_scene.data.threedmatch import PairDataset, load_pair_list
@@ -138,10 +139,12 @@ class TrainState:
 # the same: more epochs extend the schedule, the device, the worker count (tested) and the neighbour
 # backend (the same tables from each) only move the same run, and a moved out dir or data root (the
 # same files elsewhere: a session that regenerates the seeded data in another folder) is the same run;
-# skipping non-finite-gradient steps changes nothing up to the step the run would have stopped at.
+# skipping non-finite-gradient steps changes nothing up to the step the run would have stopped at,
+# and keeping each epoch's weights only writes more files.
 # Any other change would mix two runs in one folder.
 RESUME_MAY_CHANGE = ("train.epochs", "train.device", "train.num_workers", "train.out_dir",
-                     "backbone.neighbor_backend", "train.skip_nonfinite_grad", "data.root", "data.mix_root")
+                     "backbone.neighbor_backend", "train.skip_nonfinite_grad", "data.root", "data.mix_root",
+                     "train.keep_epoch_weights")
 # The checkpoint a run started from is read at its first step only, so a resumed run may name it at a
 # new path (the shipped width-16 file was renamed when width 32 replaced it), but not drop or add one:
 # from scratch and fine-tuned are two runs.
@@ -338,6 +341,7 @@ def train_epoch(state: TrainState, train_set, cfg: Config, max_steps: Optional[i
 
 
 RUN_FILES = ("last.pt", "best.pt", "train_log.jsonl")   # what a run leaves in its out dir
+EPOCHS_DIR = "epochs"   # with train.keep_epoch_weights: each validated epoch's weights, step_<step>.pt
 
 
 def is_best_epoch(history: List[dict]) -> bool:
@@ -353,13 +357,20 @@ def prepare_out_dir(out_dir: Path, resume: bool, overwrite: bool, delete: bool =
     """An earlier run's files (RUN_FILES) are continued (resume), removed (overwrite; by the
     process that may ``delete``), or the run is refused: a new run never mixes into old files."""
     old = [p for p in (out_dir / name for name in RUN_FILES) if p.exists()]
+    epochs = sorted((out_dir / EPOCHS_DIR).glob("step_*.pt"))
+    if epochs:
+        old.append(out_dir / EPOCHS_DIR)
     if not old or resume:
         return
     if not overwrite:
         raise ValueError(f"{out_dir} holds an earlier run ({', '.join(p.name for p in old)}); pass --resume "
                          f"to continue it, --overwrite to start afresh, or choose another --out-dir")
     for p in old if delete else ():
-        p.unlink(missing_ok=True)
+        if p.name == EPOCHS_DIR:
+            for f in epochs:
+                f.unlink(missing_ok=True)
+        else:
+            p.unlink(missing_ok=True)
 
 
 def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
@@ -400,5 +411,7 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
             save_checkpoint(ckpt_path, payload)
             if row is not None and is_best_epoch(state.history):
                 save_checkpoint(out_dir / "best.pt", payload)
+            if row is not None and cfg.train.keep_epoch_weights:
+                save_checkpoint(out_dir / EPOCHS_DIR / f"step_{state.step}.pt", inference_payload(payload))
     finish_distributed()
     return {"history": state.history, "step": state.step, "checkpoint": str(ckpt_path), "state": state}

@@ -71,9 +71,9 @@ def test_upgrade_legacy_fills_only_missing_keys():
     assert new["head"] == {"in_dim": 16, "sinkhorn_slack": "ot"}
     assert new["loss"] == {"type": "ce", "ignore_radius": 0.2, "supervise_slack": True}
     assert new["matching"] == {"min_score": 0.0}
-    assert new["backbone"] == {"local_frames": False}
+    assert new["backbone"] == {"local_frames": False} and new["train"] == {"keep_epoch_weights": False}
     assert old == {"head": {"in_dim": 16}, "loss": {"type": "ce", "ignore_radius": 0.2}}, "input changed"
-    assert set(LEGACY_DEFAULTS) == {"head", "loss", "matching", "backbone"}
+    assert set(LEGACY_DEFAULTS) == {"head", "loss", "matching", "backbone", "train"}
 
 
 def test_stored_config_without_new_keys_loads_with_legacy_behaviour():
@@ -83,11 +83,11 @@ def test_stored_config_without_new_keys_loads_with_legacy_behaviour():
     stored = to_dict(Config())
     del stored["head"]["sinkhorn_slack"], stored["loss"]["supervise_slack"]
     del stored["loss"]["ignore_radius"], stored["matching"]["min_score"]
-    del stored["backbone"]["local_frames"]
+    del stored["backbone"]["local_frames"], stored["train"]["keep_epoch_weights"]
     cfg = config_from_checkpoint({"config": stored})
     assert (cfg.head.sinkhorn_slack, cfg.loss.supervise_slack, cfg.loss.ignore_radius,
             cfg.matching.min_score) == ("ot", True, 0.0, 0.0)
-    assert cfg.backbone.local_frames is False
+    assert (cfg.backbone.local_frames, cfg.train.keep_epoch_weights) == (False, False)
     # A config that has the keys (every checkpoint written from now on) keeps its values.
     cfg = config_from_checkpoint({"config": to_dict(Config())})
     assert (cfg.head.sinkhorn_slack, cfg.loss.supervise_slack) == ("rpm", False)

@@ -310,3 +310,18 @@ def test_v025_config_is_the_width32_default_one_octave_finer():
     assert {k: v for k, v in dataclasses.asdict(fine.train).items() if k not in run} == \
         {k: v for k, v in dataclasses.asdict(base.train).items() if k not in run}
 
+
+def test_lrf_config_is_the_width32_default_in_local_frames():
+    """configs/synthmatch_w32_lrf.yaml: configs/synthmatch_w32.yaml (from scratch, same schedule)
+    with the KPConvs in local frames, every cloud turned over SO(3), and the turned val copy."""
+    import dataclasses
+
+    lrf, base = (load_config(CONFIGS / f"synthmatch_{s}.yaml") for s in ("w32_lrf", "w32"))
+    assert lrf.backbone.local_frames and not base.backbone.local_frames
+    assert dataclasses.replace(lrf.backbone, local_frames=False) == base.backbone
+    assert lrf.data.augment.rotation_sampling == "so3"
+    assert dataclasses.replace(lrf.data, augment=base.data.augment) == base.data
+    assert (lrf.head, lrf.loss, lrf.matching) == (base.head, base.loss, base.matching)
+    assert lrf.train.init_from is None and lrf.train.val_rotated and lrf.train.keep_epoch_weights
+    assert dataclasses.replace(lrf.train, out_dir=base.train.out_dir, val_rotated=False,
+                               keep_epoch_weights=False) == base.train

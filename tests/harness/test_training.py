@@ -209,3 +209,30 @@ def test_a_mixed_in_training_set_joins_the_pairs_and_the_trained_scenes(tiny_roo
     gone = load_config(tiny_config_file(tmp_path, tiny_root, data={"mix_root": str(tmp_path / "none")}))
     with pytest.raises(FileNotFoundError, match="data root not found: .*none"):
         _datasets(gone)
+
+
+def test_keep_epoch_weights_writes_each_validated_epoch_for_inference(tiny_root, tmp_path):
+    from rgm_scene.checkpoint import model_from_checkpoint
+
+    quiet = dict(progress=False, log=lambda *_: None)
+    spec = dict(train={"epochs": 2, "max_steps_per_epoch": 2, "keep_epoch_weights": True})
+    cfg = load_config(tiny_config_file(tmp_path, tiny_root, **spec))
+    res = train(cfg, **quiet)
+    epochs = tmp_path / "train" / "epochs"
+    assert sorted(p.name for p in epochs.iterdir()) == ["step_2.pt", "step_4.pt"]
+    last = load_checkpoint(tmp_path / "train" / "last.pt")
+    for name, step in (("step_2.pt", 2), ("step_4.pt", 4)):
+        kept = load_checkpoint(epochs / name)
+        assert "optimizer" not in kept and "scheduler" not in kept and kept["step"] == step
+        assert [r["step"] for r in kept["history"]] == [r["step"] for r in res["history"]][:step // 2]
+    for key, tensor in load_checkpoint(epochs / "step_4.pt")["model"].items():
+        torch.testing.assert_close(tensor, last["model"][key], rtol=0, atol=0)
+    model_from_checkpoint(load_checkpoint(epochs / "step_2.pt"), device="cpu")   # an inference checkpoint
+    # a new run in the folder is refused while the epochs are there; --overwrite clears them too
+    for name in ("last.pt", "best.pt", "train_log.jsonl"):
+        (tmp_path / "train" / name).unlink(missing_ok=True)
+    with pytest.raises(ValueError, match=r"holds an earlier run \(epochs\)"):
+        train(cfg, **quiet)
+    fresh = load_config(tiny_config_file(tmp_path, tiny_root, train={"epochs": 1, "max_steps_per_epoch": 1}))
+    train(fresh, overwrite=True, **quiet)
+    assert not list(epochs.glob("*.pt"))

@@ -1,7 +1,8 @@
 """Speed of the KPConv local frames (kpconv.local_frames, KPFCNConfig.local_frames), in one run.
 
 Rows:
-  * the frames of every neighbour and pool table of a pair's pyramid: the Numba kernel (Jacobi
+  * the reference points of every level (torch), then the frames of every neighbour and pool table
+    of a pair's pyramid: the Numba kernel (Jacobi
     eigenvectors, kpconv.cpu_kernels.local_frames_kernel) against the torch path built on
     torch.linalg.eigh, with the share of queries whose frames agree to 1e-6 (the axes of a repeated
     eigenvalue are arbitrary in both);
@@ -26,7 +27,7 @@ from benchmarks._common import real_or_generated_pair, timed, write_json
 from kpconv.config import KPFCNConfig
 from kpconv.fcn import KPFCN
 from kpconv.grid import grid_subsample
-from kpconv.local_frames import local_frames
+from kpconv.local_frames import local_frames, reference_points
 from kpconv.pyramid import build_pyramid
 from rgm_scene.paths import shared_3dmatch
 
@@ -59,10 +60,14 @@ def main(argv=None) -> int:
     print(f"data: {desc}, first voxel {args.voxel} m, {pts.shape[0]} points at level 0; "
           f"median of {args.repeats} after a warm-up, {args.threads} torch / Numba thread(s)")
     rows, total = [], {"numba": 0.0, "torch": 0.0}
+    _, t_ref, _ = timed(lambda: [reference_points(p, n, pyr.points[-1], pyr.lengths[-1], 0.5)
+                                 for p, n in zip(pyr.points, pyr.lengths)], args.repeats)
+    print(f"reference points of all 4 levels (sigma 0.5 m, torch): {t_ref:.4f} s")
     print(f"{'table':22s} {'queries':>8s} {'numba s':>9s} {'torch s':>9s} {'ratio':>7s} {'agree':>7s}")
     for name, q, s, nb, ql in _tables(pyr):
-        _, t_nb, a = timed(lambda: local_frames(q, s, nb, ql, cpu_kernels=True), args.repeats)
-        _, t_th, b = timed(lambda: local_frames(q, s, nb, ql, cpu_kernels=False), args.repeats)
+        refs = reference_points(q, ql, pyr.points[-1], pyr.lengths[-1], 0.5)
+        _, t_nb, a = timed(lambda: local_frames(q, s, nb, refs, cpu_kernels=True), args.repeats)
+        _, t_th, b = timed(lambda: local_frames(q, s, nb, refs, cpu_kernels=False), args.repeats)
         agree = float(((a - b).abs().amax((1, 2)) < 1e-6).double().mean())
         total["numba"] += t_nb
         total["torch"] += t_th
@@ -82,7 +87,7 @@ def main(argv=None) -> int:
     print(f"KPFCN forward (width {args.width}): plain {forward[False]:.3f} s, local frames {forward[True]:.3f} s "
           f"({forward[True] / forward[False]:.2f}x)")
     write_json(args.json, dict(data=desc, voxel=args.voxel, width=args.width, repeats=args.repeats,
-                               threads=args.threads, tables=rows, frames_total=total,
+                               threads=args.threads, tables=rows, frames_total=total, reference_points_s=t_ref,
                                forward_plain_s=forward[False], forward_local_frames_s=forward[True]))
     return 0
 

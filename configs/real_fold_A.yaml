@@ -23,6 +23,7 @@ backbone:
   # CUDA one (kpconv.neighbors.resolve_backend) | numba | torch | keops; the same tables from each
   neighbor_backend: auto
   local_frames: false     # true: KPConv offsets in per-point local frames, rotation-invariant (beyond the paper)
+  frame_context_sigma: 0.5   # metres: the frames' reference point, a Gaussian mean of the coarsest level (kpconv/local_frames.py)
   architecture: [simple, resnetb, resnetb_strided, resnetb, resnetb, resnetb_strided, resnetb, resnetb,
                  resnetb_strided, resnetb, resnetb, nearest_upsample, unary]
 head:

@@ -4,7 +4,8 @@
 
 `pyramid` is a kpconv.pyramid.Pyramid (only its points, lengths, neighbors, pools and upsamples are read).
 Blocks with a KPConv also take ``cache``, a kpconv.conv.InfluenceCache of the current batch, so the
-convolutions that read the same neighbour table compute its influence weights once.
+convolutions that read the same neighbour table compute its influence weights once, and ``refs``,
+the per-level reference points of the local frames (kpconv.local_frames; None without them).
 
 Normalisation (``norm``):
   * "instance": per channel, over the points of ONE batch element (src and tgt separately, via the
@@ -211,7 +212,7 @@ class UnaryBlock(nn.Module):
         self.norm = Norm(norm, out_dim, groups, two_pass_norm)
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE) if activation else nn.Identity()
 
-    def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None):
+    def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None, refs=None):
         return self.act(self.norm(self.linear(x), pyramid.lengths[self.level]))
 
 
@@ -221,6 +222,11 @@ def _conv_context(pyramid, level: int, strided: bool):
         return (pyramid.points[level + 1], pyramid.points[level], pyramid.pools[level],
                 pyramid.lengths[level + 1])
     return pyramid.points[level], pyramid.points[level], pyramid.neighbors[level], pyramid.lengths[level]
+
+
+def _refs(refs, level: int, strided: bool):
+    """The reference points of a KPConv's queries (those of its output level), or None."""
+    return None if refs is None else refs[level + 1 if strided else level]
 
 
 class SimpleBlock(nn.Module):
@@ -237,9 +243,9 @@ class SimpleBlock(nn.Module):
         self.norm = Norm(norm, out_dim, groups, two_pass_norm)
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
 
-    def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None):
+    def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None, refs=None):
         q, s, nb, out_len = _conv_context(pyramid, self.level, self.strided)
-        return self.act(self.norm(self.conv(q, s, nb, x, cache, out_len), out_len))
+        return self.act(self.norm(self.conv(q, s, nb, x, cache, _refs(refs, self.level, self.strided)), out_len))
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -264,10 +270,10 @@ class ResnetBottleneckBlock(nn.Module):
                          if in_dim != out_dim else None)
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
 
-    def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None):
+    def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None, refs=None):
         q, s, nb, out_len = _conv_context(pyramid, self.level, self.strided)
         y = self.unary1(x, pyramid)
-        y = self.act(self.conv_norm(self.conv(q, s, nb, y, cache, out_len), out_len))
+        y = self.act(self.conv_norm(self.conv(q, s, nb, y, cache, _refs(refs, self.level, self.strided)), out_len))
         y = self.unary2(y, pyramid)
         sc = max_pool(x, nb, self.cpu_kernels) if self.strided else x
         if self.shortcut is not None:
@@ -282,7 +288,7 @@ class NearestUpsampleBlock(nn.Module):
         super().__init__()
         self.level = level
 
-    def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None):
+    def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None, refs=None):
         idx = pyramid.upsamples[self.level][:, 0]
         pad = torch.cat([x, x.new_zeros((1, x.shape[1]))], 0)
         return pad[idx]

@@ -36,6 +36,9 @@ class KPFCNConfig:
     # (kpconv.local_frames), so the features no longer depend on the scan's orientation. Part of
     # the architecture: weights trained with one setting are meaningless under the other.
     local_frames: bool = False
+    # the frames' reference point: the mean of the coarsest level's points of the cloud weighted by
+    # a Gaussian of this scale, metres (kpconv.local_frames.reference_points); null: the cloud's centroid
+    frame_context_sigma: Optional[float] = 0.5
     architecture: List[str] = field(default_factory=lambda: [
         "simple", "resnetb",
         "resnetb_strided", "resnetb", "resnetb",

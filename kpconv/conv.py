@@ -206,24 +206,24 @@ class InfluenceCache:
         self._frames = {}
         self.computed = 0      # number of influences computed (the rest were shared)
 
-    def frames(self, q_points, s_points, neighbors, q_lengths, cpu_kernels: bool = True) -> torch.Tensor:
+    def frames(self, q_points, s_points, neighbors, q_refs, cpu_kernels: bool = True) -> torch.Tensor:
         """kpconv.local_frames.local_frames of these inputs, computed on first request."""
         key = (id(q_points), id(s_points), id(neighbors))
         entry = self._frames.get(key)
         if entry is None or entry[0] is not q_points or entry[1] is not s_points or entry[2] is not neighbors:
-            entry = (q_points, s_points, neighbors, local_frames(q_points, s_points, neighbors, q_lengths, cpu_kernels))
+            entry = (q_points, s_points, neighbors, local_frames(q_points, s_points, neighbors, q_refs, cpu_kernels))
             self._frames[key] = entry
         return entry[3]
 
     def get(self, q_points, s_points, neighbors, kernel_points, sigma: float, dtype,
-            cpu_kernels: bool = True, q_lengths: Optional[torch.Tensor] = None) -> Influence:
+            cpu_kernels: bool = True, q_refs: Optional[torch.Tensor] = None) -> Influence:
         """The Influence of these inputs (arguments as kpconv_influence), computed on first request;
-        with q_lengths, in the queries' local frames (the frames shared alike)."""
+        with q_refs (the queries' reference points), in their local frames (shared alike)."""
         key = (id(q_points), id(s_points), id(neighbors), tuple(kernel_points.detach().flatten().tolist()),
-               float(sigma), dtype, bool(cpu_kernels), q_lengths is not None)
+               float(sigma), dtype, bool(cpu_kernels), q_refs is not None)
         entry = self._entries.get(key)
         if entry is None or entry[0] is not q_points or entry[1] is not s_points or entry[2] is not neighbors:
-            frames = None if q_lengths is None else self.frames(q_points, s_points, neighbors, q_lengths, cpu_kernels)
+            frames = None if q_refs is None else self.frames(q_points, s_points, neighbors, q_refs, cpu_kernels)
             infl = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames)
             entry = (q_points, s_points, neighbors, infl)
             self._entries[key] = entry
@@ -303,7 +303,7 @@ class KPConv(nn.Module):
     radius and sigma in metres (for KPFCN level l: radius = conv_radius*dl_l, sigma = KP_extent*dl_l).
     cpu_kernels: use the Numba kernels for CPU tensors (False: torch ops everywhere).
     local_frames: read each query's neighbour offsets in its local frame (kpconv.local_frames), which
-    makes the layer invariant to a rigid motion of its input; forward then needs q_lengths.
+    makes the layer invariant to a rigid motion of its input; forward then needs q_refs.
     """
 
     def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float,
@@ -328,17 +328,18 @@ class KPConv(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
 
     def forward(self, q_points, s_points, neighbors, s_feats, cache: Optional[InfluenceCache] = None,
-                q_lengths: Optional[torch.Tensor] = None):
-        """q_lengths (B,) int64: the queries' batch lengths, needed (and only read) with local_frames."""
-        if self.local_frames and q_lengths is None:
-            raise ValueError("a KPConv with local_frames needs q_lengths (the queries' batch lengths)")
-        lengths = q_lengths if self.local_frames else None
+                q_refs: Optional[torch.Tensor] = None):
+        """q_refs (Nq, 3): the queries' reference points (kpconv.local_frames.reference_points),
+        needed (and only read) with local_frames."""
+        if self.local_frames and q_refs is None:
+            raise ValueError("a KPConv with local_frames needs q_refs (the queries' reference points)")
+        refs = q_refs if self.local_frames else None
         infl, frames = None, None
         if cache is not None:
             infl = cache.get(q_points, s_points, neighbors, self.kernel_points, self.sigma, s_feats.dtype,
-                             self.cpu_kernels, lengths)
-        elif lengths is not None:
-            frames = local_frames(q_points, s_points, neighbors, lengths, self.cpu_kernels)
+                             self.cpu_kernels, refs)
+        elif refs is not None:
+            frames = local_frames(q_points, s_points, neighbors, refs, self.cpu_kernels)
         return kpconv(q_points, s_points, neighbors, s_feats, self.kernel_points, self.weight,
                       self.sigma, self.average, influence=infl, cpu_kernels=self.cpu_kernels, frames=frames)
 

@@ -252,7 +252,7 @@ def _sym3_eigen(a, v):
 
 
 @nb.njit(cache=True)
-def _frames_chunk(ch, q_points, s_points, neighbors, centroids, frames):
+def _frames_chunk(ch, q_points, s_points, neighbors, refs, frames):
     """Queries [ch*_CHUNK, (ch+1)*_CHUNK) of local_frames_kernel (serial, for its buffers)."""
     nq, h = neighbors.shape
     ns = s_points.shape[0]
@@ -301,7 +301,7 @@ def _frames_chunk(ch, q_points, s_points, neighbors, centroids, frames):
         if lo == hi:  # all three equal: any two distinct axes
             hi = (lo + 1) % 3
         zx, zy, zz = vec[0, lo], vec[1, lo], vec[2, lo]
-        if (centroids[i, 0] - qx) * zx + (centroids[i, 1] - qy) * zy + (centroids[i, 2] - qz) * zz < 0:
+        if (refs[i, 0] - qx) * zx + (refs[i, 1] - qy) * zy + (refs[i, 2] - qz) * zz < 0:
             zx, zy, zz = -zx, -zy, -zz
         xx, xy, xz = vec[0, hi], vec[1, hi], vec[2, hi]
         if mx * xx + my * xy + mz * xz < 0:
@@ -312,9 +312,10 @@ def _frames_chunk(ch, q_points, s_points, neighbors, centroids, frames):
 
 
 @nb.njit(parallel=True, cache=True)
-def local_frames_kernel(q_points, s_points, neighbors, centroids, frames):
-    """kpconv.local_frames.local_frames on CPU: frames (Nq, 3, 3) float64 written row-wise (x, y, z)
-    from the real neighbours' offsets; centroids (Nq, 3) float64, each query's cloud centroid."""
+def local_frames_kernel(q_points, s_points, neighbors, refs, frames):
+    """The eigenvector frames of kpconv.local_frames on CPU: frames (Nq, 3, 3) float64 written
+    row-wise (x, y, z) from the real neighbours' offsets, z signed towards refs (Nq, 3) float64
+    (the queries' reference points), x the axis of most variance signed towards the mean offset."""
     nchunks = (neighbors.shape[0] + _CHUNK - 1) // _CHUNK
     for ch in nb.prange(nchunks):
-        _frames_chunk(ch, q_points, s_points, neighbors, centroids, frames)
+        _frames_chunk(ch, q_points, s_points, neighbors, refs, frames)

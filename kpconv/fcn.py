@@ -20,6 +20,7 @@ from torch import nn
 from kpconv.blocks import NORMS, NearestUpsampleBlock, ResnetBottleneckBlock, SimpleBlock, UnaryBlock
 from kpconv.config import KPFCNConfig
 from kpconv.conv import InfluenceCache
+from kpconv.local_frames import reference_points
 
 BLOCKS = ("unary", "simple", "simple_strided", "resnetb", "resnetb_strided", "nearest_upsample")
 
@@ -45,6 +46,9 @@ def _plan(cfg: KPFCNConfig) -> List[_Step]:
         v = getattr(cfg, key)
         if not (isinstance(v, (int, float)) and v > 0):
             raise ValueError(f"KPFCNConfig.{key} must be > 0, got {v!r}")
+    sigma = cfg.frame_context_sigma
+    if sigma is not None and (isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not sigma > 0):
+        raise ValueError(f"KPFCNConfig.frame_context_sigma must be > 0 or None, got {sigma!r}")
     if cfg.norm not in NORMS:
         raise ValueError(f"KPFCNConfig.norm must be one of {', '.join(NORMS)}, got {cfg.norm!r}")
     arch = cfg.architecture
@@ -154,11 +158,16 @@ class KPFCN(nn.Module):
         # Influence weights depend on this batch's coordinates only: shared by the convolutions of
         # this call that read the same neighbour table with the same kernel, then dropped.
         cache = InfluenceCache() if self.cfg.share_influence else None
+        refs = None
+        if self.cfg.local_frames:  # the frames' reference points, per level, from the coarsest level
+            ctx, ctx_len = pyramid.points[self.cfg.num_layers - 1], pyramid.lengths[self.cfg.num_layers - 1]
+            refs = [reference_points(pyramid.points[l], pyramid.lengths[l], ctx, ctx_len,
+                                     self.cfg.frame_context_sigma) for l in range(self.cfg.num_layers)]
         skips = {}
         for st, block in zip(self.steps, self.blocks):
             if st.name.endswith("_strided"):
                 skips[st.level_in] = x
-            x = block(x, pyramid, cache)
+            x = block(x, pyramid, cache, refs)
             if st.name == "nearest_upsample":
                 x = torch.cat([x, skips[st.level_out]], 1)
         return x

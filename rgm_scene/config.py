@@ -304,6 +304,8 @@ class Config:
                "must be instance, group or batch")
         _check(self.backbone.neighbor_backend in NEIGHBOR_BACKENDS, "backbone.neighbor_backend",
                f"must be one of {', '.join(NEIGHBOR_BACKENDS)}, got {self.backbone.neighbor_backend!r}")
+        fs = self.backbone.frame_context_sigma
+        _check(fs is None or fs > 0, "backbone.frame_context_sigma", f"must be > 0 (metres) or null, got {fs!r}")
         nl = self.backbone.neighbor_limits
         _check(nl is None or len(nl) == self.backbone.num_layers, "backbone.neighbor_limits",
                f"needs one limit per layer ({self.backbone.num_layers})")
@@ -398,7 +400,7 @@ def from_dict(cls, data: dict, prefix: str = "", require_all: bool = False):
 # What a stored config written before a key existed meant by its absence: the values that
 # reproduce the behaviour the checkpoint was trained and benchmarked with.
 LEGACY_DEFAULTS = {
-    "backbone": {"local_frames": False},
+    "backbone": {"local_frames": False, "frame_context_sigma": 0.5},
     "train": {"keep_epoch_weights": False},
     "head": {"sinkhorn_slack": "ot"},
     "loss": {"supervise_slack": True, "ignore_radius": 0.0},

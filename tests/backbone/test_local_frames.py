@@ -12,7 +12,7 @@ from kpconv.config import KPFCNConfig
 from kpconv.conv import KPConv, kpconv_influence
 from kpconv.fcn import KPFCN
 from kpconv.kernel_points import kernel_points
-from kpconv.local_frames import cloud_centroids, local_frames
+from kpconv.local_frames import local_frames, reference_points
 from kpconv.pyramid import build_pyramid
 
 SMALL = dict(first_subsampling_dl=0.05, first_feats_dim=16, final_feats_dim=32, group_norm_groups=8)
@@ -50,29 +50,55 @@ def _turned(pyr, rotations, shifts):
     return dataclasses.replace(pyr, points=points)
 
 
-def test_hand_worked_frame():
-    """Offsets in the z = 0 plane, spread most along x, mean on the +x side; the cloud's centroid
-    above the plane makes z = +e_z, below it -e_z (and y follows, a rotation either way)."""
+E_Z = torch.tensor([0.0, 0, 1], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("cpu_kernels", [True, False])
+def test_hand_worked_frames(cpu_kernels):
+    """Offsets in the z = 0 plane, spread most along x, mean on the +x side.
+    - Reference straight above (or below): z = +e_z (-e_z); no usable tangent, so x is the axis of
+      most variance, towards the mean offset (+x).
+    - Reference above and off to -y: x follows its tangent direction, -e_y.
+    y follows (a rotation every time); a query without a real neighbour still gets a rotation."""
     s = torch.tensor([[0.0, 0, 0], [0.10, 0.01, 0], [0.06, 0.02, 0], [-0.04, -0.01, 0], [0.0, 0.02, 0]])
-    for side in (1.0, -1.0):
-        q = torch.tensor([[0.0, 0, 0], [0.0, 0, 2 * side]])   # the second query only moves the centroid
-        nb = torch.tensor([[0, 1, 2, 3, 4, 5], [5, 5, 5, 5, 5, 5]])
-        f = local_frames(q, s, nb, torch.tensor([2]))
+    q = torch.zeros((2, 3))
+    nb = torch.tensor([[0, 1, 2, 3, 4, 5], [5, 5, 5, 5, 5, 5]])
+    for ref, z_want, x_want in (([0, 0, 2.0], E_Z, None), ([0, 0, -2.0], -E_Z, None),
+                                ([0, -3.0, 2.0], E_Z, torch.tensor([0.0, -1, 0], dtype=torch.float64))):
+        f = local_frames(q, s, nb, torch.tensor([ref, ref]), cpu_kernels)
         x, y, z = f[0]
-        assert torch.allclose(z, torch.tensor([0.0, 0, side], dtype=torch.float64), atol=1e-9)
-        assert float(x[0]) > 0.95 and abs(float(x[2])) < 1e-9
+        assert torch.allclose(z, z_want, atol=1e-9)
+        if x_want is None:
+            assert float(x[0]) > 0.95 and abs(float(x[2])) < 1e-9
+        else:
+            assert torch.allclose(x, x_want, atol=1e-9)
         assert torch.allclose(y, torch.cross(z, x, dim=0))
-        assert abs(float(torch.linalg.det(f[0])) - 1.0) < 1e-9
-        # no real neighbour: the identity
-        assert torch.equal(f[1], torch.eye(3, dtype=torch.float64))
+        for frame in f:
+            assert torch.allclose(frame @ frame.T, torch.eye(3, dtype=torch.float64), atol=1e-9)
+            assert abs(float(torch.linalg.det(frame)) - 1.0) < 1e-9
+    with pytest.raises(ValueError, match="q_refs must have shape"):
+        local_frames(q, s, nb, torch.zeros((3, 3)))
 
 
-def test_cloud_centroids_per_batch_element():
-    p = torch.tensor([[0.0, 0, 0], [2, 0, 0], [0, 4, 0]])
-    c = cloud_centroids(p, torch.tensor([2, 1]))
-    assert torch.allclose(c, torch.tensor([[1.0, 0, 0], [1, 0, 0], [0, 4, 0]], dtype=torch.float64))
-    with pytest.raises(ValueError, match="lengths sum to 2"):
-        cloud_centroids(p, torch.tensor([1, 1]))
+def test_reference_points_hand_worked():
+    """Two clouds. sigma None: each cloud's context mean. A small sigma: the nearest context point;
+    a large one: the plain mean again; in between, a weighted mean, hand-computed."""
+    pts = torch.tensor([[0.0, 0, 0], [10.0, 0, 0], [5.0, 5, 5]])
+    ctx = torch.tensor([[0.0, 0, 0], [2.0, 0, 0], [5.0, 5, 6]])
+    lengths, ctx_lengths = torch.tensor([2, 1]), torch.tensor([2, 1])
+    means = torch.tensor([[1.0, 0, 0], [1.0, 0, 0], [5.0, 5, 6]], dtype=torch.float64)
+    assert torch.allclose(reference_points(pts, lengths, ctx, ctx_lengths, None), means)
+    near = torch.tensor([[0.0, 0, 0], [2.0, 0, 0], [5.0, 5, 6]], dtype=torch.float64)
+    assert torch.allclose(reference_points(pts, lengths, ctx, ctx_lengths, 0.05), near)
+    assert torch.allclose(reference_points(pts, lengths, ctx, ctx_lengths, 1e4), means)
+    # point 0, sigma 1: weights 1 (d = 0) and exp(-4 / 2) (d = 2)
+    w = np.exp(-2.0)
+    got = reference_points(pts, lengths, ctx, ctx_lengths, 1.0)[0]
+    assert torch.allclose(got, torch.tensor([2.0 * w / (1 + w), 0, 0], dtype=torch.float64))
+    with pytest.raises(ValueError, match="no context points"):
+        reference_points(pts, lengths, ctx[:2], torch.tensor([2, 0]), 1.0)
+    with pytest.raises(ValueError, match="sigma must be > 0"):
+        reference_points(pts, lengths, ctx, ctx_lengths, 0.0)
 
 
 @pytest.mark.parametrize("cpu_kernels", [True, False])
@@ -100,10 +126,10 @@ def test_influence_in_frames_matches_naive_loop(cpu_kernels):
                          0.08, frames=torch.eye(3))
 
 
-def test_kpconv_with_frames_needs_lengths():
+def test_kpconv_with_frames_needs_reference_points():
     conv = KPConv(2, 3, 0.1, 0.08, local_frames=True)
     p = torch.rand(5, 3)
-    with pytest.raises(ValueError, match="needs q_lengths"):
+    with pytest.raises(ValueError, match="needs q_refs"):
         conv(p, p, torch.zeros((5, 2), dtype=torch.int64), torch.rand(5, 2))
 
 
@@ -115,24 +141,47 @@ def corner_pyramid():
                          neighbor_limits=[38, 36, 36, 38])
 
 
-def _features_after_turn(pyr, local, cpu_kernels=True, share_influence=True):
+def _features_after_turn(pyr, local, cpu_kernels=True, share_influence=True, sigma=0.5):
     rotations = [torch.from_numpy(Rotation.random(random_state=k).as_matrix()).float() for k in (1, 2)]
     shifts = [torch.tensor([1.0, -2.0, 0.5]), torch.tensor([-3.0, 0.0, 2.0])]
-    cfg = KPFCNConfig(**SMALL, local_frames=local, cpu_kernels=cpu_kernels, share_influence=share_influence)
+    cfg = KPFCNConfig(**SMALL, local_frames=local, cpu_kernels=cpu_kernels, share_influence=share_influence,
+                      frame_context_sigma=sigma)
     torch.manual_seed(0)
     net = KPFCN(cfg).eval()
     with torch.no_grad():
         return net(pyr), net(_turned(pyr, rotations, shifts))
 
 
-@pytest.mark.parametrize("cpu_kernels,share_influence", [(True, True), (False, False)])
-def test_kpfcn_with_frames_is_invariant_to_turning_each_cloud(corner_pyramid, cpu_kernels, share_influence):
-    a, b = _features_after_turn(corner_pyramid, True, cpu_kernels, share_influence)
+@pytest.mark.parametrize("cpu_kernels,share_influence,sigma", [(True, True, 0.5), (False, False, 0.5),
+                                                               (True, True, None)])
+def test_kpfcn_with_frames_is_invariant_to_turning_each_cloud(corner_pyramid, cpu_kernels, share_influence, sigma):
+    a, b = _features_after_turn(corner_pyramid, True, cpu_kernels, share_influence, sigma)
     cos = torch.nn.functional.cosine_similarity(a, b, dim=1)
-    assert float(cos.median()) > 0.99999 and float(cos.min()) > 0.99
+    # Exact up to float32 rounding, except downstream of the few queries whose reference point lies
+    # almost in their tangent plane (the sign of z is a coin there): a fifth of the outputs, by the
+    # receptive field, are a little off (the frames themselves: test_frames_turn_with_each_cloud).
+    assert float(cos.median()) > 0.99999 and float(cos.mean()) > 0.98
     # the same network without frames: the features follow the orientation
     a, b = _features_after_turn(corner_pyramid, False, cpu_kernels, share_influence)
     assert float(torch.nn.functional.cosine_similarity(a, b, dim=1).median()) < 0.9
+
+
+def test_frames_turn_with_each_cloud(corner_pyramid):
+    """F -> F R^T on every neighbour and pool table when each cloud of the pyramid is turned and moved."""
+    pyr = corner_pyramid
+    rotations = [torch.from_numpy(Rotation.random(random_state=k).as_matrix()).float() for k in (1, 2)]
+    turned = _turned(pyr, rotations, [torch.tensor([1.0, -2.0, 0.5]), torch.tensor([-3.0, 0.0, 2.0])])
+    tables = [(l, l, "neighbors", l) for l in range(4)] + [(l + 1, l, "pools", l) for l in range(3)]
+    for q_level, s_level, kind, t in tables:
+        frames = []
+        for p in (pyr, turned):
+            refs = reference_points(p.points[q_level], p.lengths[q_level], p.points[3], p.lengths[3], 0.5)
+            frames.append(local_frames(p.points[q_level], p.points[s_level], getattr(p, kind)[t], refs))
+        n0 = int(pyr.lengths[q_level][0])
+        rot = torch.cat([rotations[0].double().expand(n0, 3, 3),
+                         rotations[1].double().expand(frames[0].shape[0] - n0, 3, 3)])
+        agree = ((frames[0] @ rot.transpose(1, 2) - frames[1]).abs().amax((1, 2)) < 1e-4).double().mean()
+        assert float(agree) > 0.995, (kind, t, float(agree))
 
 
 def test_kpfcn_with_frames_on_a_real_pair(real_pair):
@@ -167,9 +216,11 @@ def test_numba_frames_match_torch_eigh(corner_pyramid):
     pyr = corner_pyramid
     tables = [(pyr.points[l], pyr.points[l], pyr.neighbors[l], pyr.lengths[l]) for l in range(4)]
     tables += [(pyr.points[l + 1], pyr.points[l], pyr.pools[l], pyr.lengths[l + 1]) for l in range(3)]
+    ctx, ctx_lengths = pyr.points[3], pyr.lengths[3]
     for q, s, nb, lengths in tables:
-        a = local_frames(q, s, nb, lengths, cpu_kernels=True)
-        b = local_frames(q, s, nb, lengths, cpu_kernels=False)
+        refs = reference_points(q, lengths, ctx, ctx_lengths, 0.5)
+        a = local_frames(q, s, nb, refs, cpu_kernels=True)
+        b = local_frames(q, s, nb, refs, cpu_kernels=False)
         assert a.shape == b.shape == (q.shape[0], 3, 3) and a.dtype == b.dtype == torch.float64
         agree = (a - b).abs().amax((1, 2)) < 1e-6
         assert float(agree.float().mean()) > 0.995

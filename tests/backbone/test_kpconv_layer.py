@@ -42,13 +42,7 @@ def _naive(q, s, nb, f, kp, w, sigma, average=True):
     return out
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: OpenMP spin-waits make tiny ops crawl on a busy 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture

@@ -11,14 +11,7 @@ from kpconv.fcn import KPFCN, superpoint_level
 SMALL = dict(first_feats_dim=16, final_feats_dim=128)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine, OpenMP threads spin-waiting on each other made
-    these small-tensor steps ~10x slower in CPU time. Restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _pyramid(src, tgt, dl=0.025, limits=(38, 36, 36, 38)):

@@ -18,12 +18,7 @@ from kpconv.pyramid import build_pyramid
 SMALL = dict(first_subsampling_dl=0.05, first_feats_dim=16, final_feats_dim=32, group_norm_groups=8)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _room_corner(rng, n):

@@ -208,27 +208,29 @@ class InfluenceCache:
 
     def frames(self, q_points, s_points, neighbors, q_refs, cpu_kernels: bool = True) -> torch.Tensor:
         """kpconv.local_frames.local_frames of these inputs, computed on first request."""
-        key = (id(q_points), id(s_points), id(neighbors))
+        key = (id(q_points), id(s_points), id(neighbors), id(q_refs))
         entry = self._frames.get(key)
-        if entry is None or entry[0] is not q_points or entry[1] is not s_points or entry[2] is not neighbors:
-            entry = (q_points, s_points, neighbors, local_frames(q_points, s_points, neighbors, q_refs, cpu_kernels))
+        if entry is None or any(a is not b for a, b in zip(entry, (q_points, s_points, neighbors, q_refs))):
+            frames = local_frames(q_points, s_points, neighbors, q_refs, cpu_kernels)
+            entry = (q_points, s_points, neighbors, q_refs, frames)
             self._frames[key] = entry
-        return entry[3]
+        return entry[4]
 
     def get(self, q_points, s_points, neighbors, kernel_points, sigma: float, dtype,
             cpu_kernels: bool = True, q_refs: Optional[torch.Tensor] = None) -> Influence:
         """The Influence of these inputs (arguments as kpconv_influence), computed on first request;
         with q_refs (the queries' reference points), in their local frames (shared alike)."""
         key = (id(q_points), id(s_points), id(neighbors), tuple(kernel_points.detach().flatten().tolist()),
-               float(sigma), dtype, bool(cpu_kernels), q_refs is not None)
+               float(sigma), dtype, bool(cpu_kernels), None if q_refs is None else id(q_refs))
         entry = self._entries.get(key)
-        if entry is None or entry[0] is not q_points or entry[1] is not s_points or entry[2] is not neighbors:
+        if entry is None or entry[0] is not q_points or entry[1] is not s_points or entry[2] is not neighbors \
+                or entry[3] is not q_refs:
             frames = None if q_refs is None else self.frames(q_points, s_points, neighbors, q_refs, cpu_kernels)
             infl = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames)
-            entry = (q_points, s_points, neighbors, infl)
+            entry = (q_points, s_points, neighbors, q_refs, infl)
             self._entries[key] = entry
             self.computed += 1
-        return entry[3]
+        return entry[4]
 
 
 class _ContractCPU(torch.autograd.Function):
@@ -269,6 +271,8 @@ def kpconv(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tens
     _check_tensors(q_points=(q_points, 2), s_points=(s_points, 2), neighbors=(neighbors, 2),
                    s_feats=(s_feats, 2), kernel_points=(kernel_points, 2), weight=(weight, 3))
     dtype = s_feats.dtype
+    if influence is not None and frames is not None:
+        raise ValueError("pass frames or a precomputed influence, not both (the influence already holds its frames)")
     if influence is None:  # validates the geometry (the cache did, when it computed `influence`)
         influence = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames)
     _check_features(s_points, s_feats, kernel_points, weight)

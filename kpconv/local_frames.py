@@ -38,8 +38,9 @@ import torch
 
 from kpconv import cpu_kernels as _cpu
 
-# Queries per chunk: the (n, H, 3) float64 offsets of a 40k-point level fit a few tens of MB.
-_CHUNK = 1 << 15
+# Elements per chunk of the torch paths' temporaries ((n, H, 3) offsets, (n, M) context weights,
+# float64): a few tens of MB whatever the level's size.
+_CHUNK = 1 << 21
 _NUMBA = (torch.float32, torch.float64)
 # x follows the reference point's direction where its projection on the tangent plane keeps at
 # least this share of its length (the reference not within ~11 degrees of the normal)
@@ -56,10 +57,13 @@ def reference_points(points: torch.Tensor, lengths: torch.Tensor, context: torch
     points (N, 3), context (M, 3) metres, stacked by (B,) int64 lengths / context_lengths (the same
     B clouds); sigma metres. -> (N, 3) float64.
     """
-    if lengths.shape != context_lengths.shape:
-        raise ValueError(f"{lengths.shape[0]} clouds of points but {context_lengths.shape[0]} of context")
-    if int(lengths.sum()) != points.shape[0] or int(context_lengths.sum()) != context.shape[0]:
-        raise ValueError("lengths do not sum to the number of points (or of context points)")
+    if lengths.dim() != 1 or lengths.shape != context_lengths.shape:
+        raise ValueError(f"lengths of shape {tuple(lengths.shape)} and context_lengths of shape "
+                         f"{tuple(context_lengths.shape)} must be the same (B,)")
+    if int(lengths.sum()) != points.shape[0]:
+        raise ValueError(f"lengths sum to {int(lengths.sum())} for {points.shape[0]} points")
+    if int(context_lengths.sum()) != context.shape[0]:
+        raise ValueError(f"context_lengths sum to {int(context_lengths.sum())} for {context.shape[0]} context points")
     for b in range(lengths.shape[0]):
         if int(lengths[b]) > 0 and int(context_lengths[b]) == 0:
             raise ValueError(f"cloud {b} has points but no context points")
@@ -74,8 +78,9 @@ def reference_points(points: torch.Tensor, lengths: torch.Tensor, context: torch
         c = context[ctx_starts[b]:ctx_starts[b + 1]].to(torch.float64)
         if q.shape[0] == 0:
             continue
-        for i in range(0, q.shape[0], _CHUNK):
-            d2 = torch.cdist(q[i:i + _CHUNK], c).square_()
+        rows = max(1, _CHUNK // c.shape[0])
+        for i in range(0, q.shape[0], rows):
+            d2 = torch.cdist(q[i:i + rows], c).square_()
             # shifted by each row's nearest context point, so the largest weight is 1 (no 0 / 0)
             w = torch.exp(-(d2 - d2.amin(1, keepdim=True)) / (2.0 * sigma * sigma))
             out[starts[b] + i:starts[b] + i + w.shape[0]] = (w @ c) / w.sum(1, keepdim=True)
@@ -130,8 +135,9 @@ def _eigen_frames(q_points, s_points, neighbors, refs, cpu_kernels):
         return frames
     s_pad = torch.cat([s_points.to(torch.float64), s_points.new_zeros((1, 3), dtype=torch.float64)], 0)
     ns = s_points.shape[0]
-    for start in range(0, nq, max(1, _CHUNK // max(h, 1))):
-        end = min(nq, start + max(1, _CHUNK // max(h, 1)))
+    rows = max(1, _CHUNK // (3 * h))
+    for start in range(0, nq, rows):
+        end = min(nq, start + rows)
         inds = neighbors[start:end]
         q = q_points[start:end].to(torch.float64)
         real = (inds < ns).to(torch.float64)[..., None]                         # (n, H, 1)

@@ -218,7 +218,7 @@ class TrainConfig:
     # a step whose gradients hold NaN or inf (the loss itself finite) is skipped and counted in the
     # epoch's log row (skipped_steps) instead of stopping the run; off: such a step is an error
     skip_nonfinite_grad: bool = False
-    # each validated epoch's weights, exported for inference (no optimiser), kept as
+    # each epoch's weights (after its validation), exported for inference (no optimiser), kept as
     # <out_dir>/epochs/step_<step>.pt, so the epoch that a stopping rule by val RR picks can be
     # scored; best.pt keeps the epoch of the lowest val loss only
     keep_epoch_weights: bool = False

@@ -171,10 +171,14 @@ def init_weights(model: torch.nn.Module, path, device, cfg: Optional[Config] = N
         raise FileNotFoundError(f"train.init_from: checkpoint not found: {path}")
     ckpt = load_checkpoint(path, map_location=device)
     if cfg is not None:
-        have = config_from_checkpoint(ckpt, path).backbone.local_frames
+        stored = config_from_checkpoint(ckpt, path).backbone
+        have = stored.local_frames
         if have != cfg.backbone.local_frames:
             raise ValueError(f"train.init_from: {path} was trained with backbone.local_frames: {str(have).lower()}, "
                              f"this config has {str(cfg.backbone.local_frames).lower()}")
+        if have and stored.frame_context_sigma != cfg.backbone.frame_context_sigma:
+            raise ValueError(f"train.init_from: {path} was trained with backbone.frame_context_sigma: "
+                             f"{stored.frame_context_sigma}, this config has {cfg.backbone.frame_context_sigma}")
     load_model_weights(model, ckpt, path)
 
 
@@ -408,10 +412,11 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
             log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
         if state.rank == 0:
             payload = state.checkpoint_payload(cfg)
+            # the epoch's kept weights before last.pt: a run stopped between the two redoes the epoch
+            if row is not None and cfg.train.keep_epoch_weights:
+                save_checkpoint(out_dir / EPOCHS_DIR / f"step_{state.step}.pt", inference_payload(payload))
             save_checkpoint(ckpt_path, payload)
             if row is not None and is_best_epoch(state.history):
                 save_checkpoint(out_dir / "best.pt", payload)
-            if row is not None and cfg.train.keep_epoch_weights:
-                save_checkpoint(out_dir / EPOCHS_DIR / f"step_{state.step}.pt", inference_payload(payload))
     finish_distributed()
     return {"history": state.history, "step": state.step, "checkpoint": str(ckpt_path), "state": state}

@@ -121,6 +121,27 @@ def test_influence_in_frames_matches_naive_loop(cpu_kernels):
                          0.08, frames=torch.eye(3))
 
 
+def test_cache_shares_frames_per_table_and_keeps_plain_apart(corner_pyramid):
+    """Two convolutions on one table share its frames; the same table without reference points is
+    another influence (the plain one); passing frames beside an influence is refused."""
+    from kpconv.conv import InfluenceCache, kpconv
+
+    pyr = corner_pyramid
+    q, nb = pyr.points[1], pyr.neighbors[1]
+    refs = reference_points(q, pyr.lengths[1], pyr.points[3], pyr.lengths[3], 0.5)
+    cache = InfluenceCache()
+    kp = torch.from_numpy(np.array(kernel_points(15, 0.25)))
+    framed = cache.get(q, q, nb, kp, 0.2, torch.float32, True, refs)
+    assert cache.frames(q, q, nb, refs) is cache.frames(q, q, nb, refs)
+    assert cache.get(q, q, nb, kp, 0.2, torch.float32, True, refs) is framed and cache.computed == 1
+    plain = cache.get(q, q, nb, kp, 0.2, torch.float32, True)
+    assert plain is not framed and cache.computed == 2
+    assert not np.array_equal(plain.weights.numpy(), framed.weights.numpy())
+    feats = torch.rand(q.shape[0], 2)
+    with pytest.raises(ValueError, match="not both"):
+        kpconv(q, q, nb, feats, kp, torch.rand(15, 2, 3), 0.2, influence=framed, frames=torch.eye(3).repeat(len(q), 1, 1))
+
+
 def test_kpconv_with_frames_needs_reference_points():
     conv = KPConv(2, 3, 0.1, 0.08, local_frames=True)
     p = torch.rand(5, 3)

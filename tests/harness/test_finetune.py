@@ -118,6 +118,15 @@ def test_init_from_loads_the_checkpoint_weights_and_a_missing_one_is_an_error(tm
                                           backbone={"local_frames": True}))
     with pytest.raises(ValueError, match="train.init_from: .* backbone.local_frames: false, this config has true"):
         start_state(framed, resume=False, log=lambda *_: None)
+    # a local-frames checkpoint under another frame_context_sigma: other frames, refused too
+    (tmp_path / "lf").mkdir()
+    lf = load_config(tiny_config_file(tmp_path / "lf", root, backbone={"local_frames": True},
+                                      train={"epochs": 1, "max_steps_per_epoch": 1}))
+    lf_ckpt = train(lf, progress=False, log=lambda *_: None)["checkpoint"]
+    other = load_config(tiny_config_file(tmp_path / "lf", root, train={"init_from": lf_ckpt},
+                                         backbone={"local_frames": True, "frame_context_sigma": 0.3}))
+    with pytest.raises(ValueError, match="frame_context_sigma: 0.5, this config has 0.3"):
+        start_state(other, resume=False, log=lambda *_: None)
 
 
 def test_val_rotated_logs_the_rotated_figures(tmp_path, tiny_setup):

@@ -139,7 +139,8 @@ def test_cache_shares_frames_per_table_and_keeps_plain_apart(corner_pyramid):
     assert not np.array_equal(plain.weights.numpy(), framed.weights.numpy())
     feats = torch.rand(q.shape[0], 2)
     with pytest.raises(ValueError, match="not both"):
-        kpconv(q, q, nb, feats, kp, torch.rand(15, 2, 3), 0.2, influence=framed, frames=torch.eye(3).repeat(len(q), 1, 1))
+        kpconv(q, q, nb, feats, kp, torch.rand(15, 2, 3), 0.2, influence=framed,
+               frames=torch.eye(3).repeat(len(q), 1, 1))
 
 
 def test_kpconv_with_frames_needs_reference_points():

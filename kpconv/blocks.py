@@ -216,17 +216,13 @@ class UnaryBlock(nn.Module):
         return self.act(self.norm(self.linear(x), pyramid.lengths[self.level]))
 
 
-def _conv_context(pyramid, level: int, strided: bool):
-    """(queries, supports, neighbour table, output lengths) of a KPConv reading level `level`."""
-    if strided:
-        return (pyramid.points[level + 1], pyramid.points[level], pyramid.pools[level],
-                pyramid.lengths[level + 1])
-    return pyramid.points[level], pyramid.points[level], pyramid.neighbors[level], pyramid.lengths[level]
-
-
-def _refs(refs, level: int, strided: bool):
-    """The reference points of a KPConv's queries (those of its output level), or None."""
-    return None if refs is None else refs[level + 1 if strided else level]
+def _conv_context(pyramid, level: int, strided: bool, refs=None):
+    """(queries, supports, neighbour table, output lengths, the queries' reference points or None)
+    of a KPConv reading level `level`; refs: the per-level reference points of the local frames."""
+    out = level + 1 if strided else level
+    table = pyramid.pools[level] if strided else pyramid.neighbors[level]
+    return (pyramid.points[out], pyramid.points[level], table, pyramid.lengths[out],
+            None if refs is None else refs[out])
 
 
 class SimpleBlock(nn.Module):
@@ -244,8 +240,8 @@ class SimpleBlock(nn.Module):
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
 
     def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None, refs=None):
-        q, s, nb, out_len = _conv_context(pyramid, self.level, self.strided)
-        return self.act(self.norm(self.conv(q, s, nb, x, cache, _refs(refs, self.level, self.strided)), out_len))
+        q, s, nb, out_len, q_refs = _conv_context(pyramid, self.level, self.strided, refs)
+        return self.act(self.norm(self.conv(q, s, nb, x, cache, q_refs), out_len))
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -271,9 +267,9 @@ class ResnetBottleneckBlock(nn.Module):
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
 
     def forward(self, x, pyramid, cache: Optional[InfluenceCache] = None, refs=None):
-        q, s, nb, out_len = _conv_context(pyramid, self.level, self.strided)
+        q, s, nb, out_len, q_refs = _conv_context(pyramid, self.level, self.strided, refs)
         y = self.unary1(x, pyramid)
-        y = self.act(self.conv_norm(self.conv(q, s, nb, y, cache, _refs(refs, self.level, self.strided)), out_len))
+        y = self.act(self.conv_norm(self.conv(q, s, nb, y, cache, q_refs), out_len))
         y = self.unary2(y, pyramid)
         sc = max_pool(x, nb, self.cpu_kernels) if self.strided else x
         if self.shortcut is not None:

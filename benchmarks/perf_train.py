@@ -30,10 +30,9 @@ import torch
 
 
 from benchmarks._common import PAIR_SAMPLES, real_or_generated_pair, write_json
-from rgm_scene.checkpoint import load_checkpoint, load_model_weights
 from rgm_scene.config import load_config
 from rgm_scene.paths import CHECKOUT_DIR, default_checkpoint, default_synth_root, shared_3dmatch
-from rgm_scene.train import _datasets, epoch_indices, make_loader, start_state, train_step
+from rgm_scene.train import _datasets, epoch_indices, init_weights, make_loader, start_state, train_step
 
 CONFIGS = CHECKOUT_DIR / "configs"
 
@@ -78,7 +77,7 @@ class Runner:
         self.cfg = cfg
         self.state = start_state(cfg, resume=False, log=lambda *_: None)
         if init is not None:  # trained weights: a trained head's attention is what makes denormals
-            load_model_weights(self.state.model, load_checkpoint(init), init)
+            init_weights(self.state.model, init, self.state.device, cfg)   # refuses another local_frames
         self.loader, self.sampler = make_loader(train_set, cfg)
         n = len(train_set)
         self.order = epoch_indices(n, cfg.train.seed, 0, 0, 1)

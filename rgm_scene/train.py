@@ -377,6 +377,23 @@ def prepare_out_dir(out_dir: Path, resume: bool, overwrite: bool, delete: bool =
             p.unlink(missing_ok=True)
 
 
+def trim_past_resume_point(out_dir: Path, history: List[dict], step: int, log: Callable[[str], None]) -> None:
+    """Drop what a stopped run wrote after its last.pt (the epoch's log line and kept weights come
+    first): log lines past ``history`` and kept epochs past ``step``, so the resumed run does not
+    log an epoch twice or keep a stale epoch file beside the one it writes again."""
+    log_path = out_dir / "train_log.jsonl"
+    lines = log_path.read_text().splitlines(keepends=True) if log_path.is_file() else []
+    if len(lines) > len(history):
+        log_path.write_text("".join(lines[:len(history)]))
+        log(f"resume: dropped {len(lines) - len(history)} line(s) of {log_path} written after last.pt")
+    stale = [p for p in (out_dir / EPOCHS_DIR).glob("step_*.pt")
+             if p.stem[len("step_"):].isdigit() and int(p.stem[len("step_"):]) > step]
+    for p in stale:
+        p.unlink()
+    if stale:
+        log(f"resume: removed kept epoch(s) past step {step}: {', '.join(sorted(p.name for p in stale))}")
+
+
 def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
           log: Callable[[str], None] = _log.info, progress: bool = True, overwrite: bool = False) -> dict:
     """Train from ``cfg``; returns the per-epoch history, the step count, the checkpoint path and the
@@ -395,6 +412,8 @@ def train(cfg: Config, resume: bool = False, max_steps: Optional[int] = None,
     train_set, val_set = _datasets(cfg)
     prepare_out_dir(out_dir, resume, overwrite, delete=int(os.environ.get("RANK", "0")) == 0)
     state = start_state(cfg, resume, log)
+    if resume and state.rank == 0 and ckpt_path.is_file():
+        trim_past_resume_point(out_dir, state.history, state.step, log)
     state.trained_scenes = sorted({r.scene for r in train_set.records})
     loader = make_loader(train_set, cfg)
     while state.epoch < cfg.train.epochs and (max_steps is None or state.step < max_steps):

@@ -1,4 +1,5 @@
 """Training: the loss goes down, resume replays the same steps, DDP keeps replicas equal."""
+import json
 import os
 from pathlib import Path
 import socket
@@ -236,3 +237,31 @@ def test_keep_epoch_weights_writes_each_validated_epoch_for_inference(tiny_root,
     fresh = load_config(tiny_config_file(tmp_path, tiny_root, train={"epochs": 1, "max_steps_per_epoch": 1}))
     train(fresh, overwrite=True, **quiet)
     assert not list(epochs.glob("*.pt"))
+
+
+def test_resume_drops_what_a_stop_between_the_epoch_files_left_behind(tiny_root, tmp_path):
+    """The log line and kept weights of an epoch land before its last.pt: a run stopped between them
+    (last.pt still at the epoch before) must not log that epoch twice or keep its stale weights."""
+    import shutil
+
+    messages = []
+    quiet = dict(progress=False, log=messages.append)
+    spec = dict(train={"epochs": 2, "max_steps_per_epoch": 2, "keep_epoch_weights": True})
+    cfg = load_config(tiny_config_file(tmp_path, tiny_root, **spec))
+    run = tmp_path / "train"
+    train(cfg, max_steps=2, **quiet)
+    shutil.copy(run / "last.pt", tmp_path / "after_epoch_1.pt")
+    train(cfg, resume=True, **quiet)
+    whole = (run / "train_log.jsonl").read_text().splitlines()
+    assert len(whole) == 2 and (run / "epochs" / "step_4.pt").is_file()
+    # the stop: epoch 2's log line and step_4.pt written, last.pt still at step 2
+    shutil.copy(tmp_path / "after_epoch_1.pt", run / "last.pt")
+    (run / "epochs" / "step_6.pt").write_bytes(b"stale")
+    messages.clear()
+    res = train(cfg, resume=True, **quiet)
+    again = (run / "train_log.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in again] == [2, 4] == [r["step"] for r in res["history"]]
+    assert json.loads(again[0]) == json.loads(whole[0])
+    assert sorted(p.name for p in (run / "epochs").iterdir()) == ["step_2.pt", "step_4.pt"]
+    assert any("dropped 1 line(s)" in m for m in messages)
+    assert any("step_4.pt, step_6.pt" in m for m in messages)

@@ -113,9 +113,9 @@ def test_shipped_fold_checkpoints_hold_out_exactly_their_folds():
 
     folds = load_folds(REPO / "configs" / "real_folds.yaml")
     ckpts = {f: default_checkpoint().parent / f"real_fold_{f}.pt" for f in folds.folds}
-    for f, ck in ckpts.items():
-        assert trained_scenes(ck) == folds.training_scenes(f)
     every = [s for scenes in folds.folds.values() for s in scenes]
+    for f, ck in ckpts.items():   # the SynthMatch rooms mixed into the training are no test scene
+        assert [s for s in trained_scenes(ck) if s in every] == folds.training_scenes(f)
     chosen = assign_checkpoints(list(ckpts.values()), every)
     assert chosen == {s: ckpts[folds.fold_of(s)] for s in every}
 
@@ -141,19 +141,21 @@ def test_all_scenes_checkpoint_is_refused_on_every_official_test_scene(tmp_path)
         assert not out.exists()
 
 
-@pytest.mark.parametrize("name, config", [("real_fold_A", "real_fold_A_w32"), ("real_fold_B", "real_fold_B_w32"),
-                                          ("real_all", "real_all_w32")])
-def test_shipped_real_checkpoints_are_their_width32_runs_at_the_chosen_step(name, config):
+@pytest.mark.parametrize("name, config, step", [("real_fold_A", "real_fold_A_w32_mix", 3000),
+                                                ("real_fold_B", "real_fold_B_w32_mix", 2000),
+                                                ("real_all", "real_all_w32", 3000)])
+def test_shipped_real_checkpoints_are_their_runs_at_the_chosen_step(name, config, step):
     """Each shipped real checkpoint carries exactly the config docs/real_training.md names for it,
-    stopped at step 3000 (the epoch val chose), and the log beside it is that run's history."""
+    stopped at the step val chose, and the log beside it is that run's whole history (the
+    checkpoint's own history its first rows)."""
     from rgm_scene.checkpoint import config_from_checkpoint
     from rgm_scene.config import load_config
     from rgm_scene.paths import default_checkpoint
 
     ck = load_checkpoint(default_checkpoint().parent / f"{name}.pt")
     assert config_from_checkpoint(ck) == load_config(REPO / "configs" / f"{config}.yaml")
-    assert ck["step"] == 3000 and "optimizer" not in ck
+    assert ck["step"] == step and "optimizer" not in ck
     log = default_checkpoint().parent / f"{name}_train_log.jsonl"
     rows = [json.loads(line) for line in log.read_text().splitlines()]
     assert [r["step"] for r in rows] == [500, 1000, 1500, 2000, 2500, 3000]
-    assert rows == ck["history"]
+    assert rows[:step // 500] == ck["history"]

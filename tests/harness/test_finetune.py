@@ -265,6 +265,28 @@ def test_mix_configs_are_the_w32_runs_with_as_many_synthmatch_pairs(fold, size):
 
 
 @pytest.mark.parametrize("fold", ["A", "B"])
+def test_lrf_fold_configs_are_the_mix_runs_in_local_frames(fold):
+    """configs/real_fold_<F>_w32_lrf.yaml: the shipped (mix) fold run with the KPConvs in local
+    frames, fine-tuned from the local-frames SynthMatch run's model, every cloud turned over SO(3)
+    and the turned val copy; the architecture is the local-frames SynthMatch run's, so the
+    init_from check passes."""
+    import dataclasses
+
+    lrf, base = (load_config(CONFIGS / f"real_fold_{fold}_w32{s}.yaml") for s in ("_lrf", "_mix"))
+    assert lrf.backbone.local_frames and not base.backbone.local_frames
+    assert dataclasses.replace(lrf.backbone, local_frames=False) == base.backbone
+    assert lrf.backbone == load_config(CONFIGS / "synthmatch_w32_lrf.yaml").backbone
+    assert lrf.data.augment.rotation_sampling == "so3" and lrf.data.augment.rotation_deg == 360.0
+    assert dataclasses.replace(lrf.data, augment=base.data.augment) == base.data
+    assert (lrf.head, lrf.loss, lrf.matching) == (base.head, base.loss, base.matching)
+    assert lrf.train.init_from == "training/synthmatch_w32_lrf/chosen_step_11400.pt"
+    assert (CONFIGS.parent / lrf.train.init_from).is_file()
+    assert lrf.train.out_dir == f"training/real_fold_{fold}_w32_lrf" and lrf.train.val_rotated   # (the base has it)
+    assert dataclasses.replace(lrf.train, init_from=base.train.init_from, out_dir=base.train.out_dir,
+                               keep_epoch_weights=False) == base.train
+
+
+@pytest.mark.parametrize("fold", ["A", "B"])
 def test_w32_fold_configs_are_the_rot15_runs_from_the_width32_default(fold):
     """configs/real_fold_<F>_w32.yaml: the 15-degree fold run at width 32, fine-tuned from the shipped
     width-32 checkpoint; width, init and out dir are the only differences."""

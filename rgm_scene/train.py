@@ -384,7 +384,9 @@ def trim_past_resume_point(out_dir: Path, history: List[dict], step: int, log: C
     log_path = out_dir / "train_log.jsonl"
     lines = log_path.read_text().splitlines(keepends=True) if log_path.is_file() else []
     if len(lines) > len(history):
-        log_path.write_text("".join(lines[:len(history)]))
+        tmp = log_path.with_name(log_path.name + ".tmp")   # replaced whole: a stop here loses no line
+        tmp.write_text("".join(lines[:len(history)]))
+        os.replace(tmp, log_path)
         log(f"resume: dropped {len(lines) - len(history)} line(s) of {log_path} written after last.pt")
     stale = [p for p in (out_dir / EPOCHS_DIR).glob("step_*.pt")
              if p.stem[len("step_"):].isdigit() and int(p.stem[len("step_"):]) > step]

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
-import tempfile
 from pathlib import Path
 from typing import Tuple
 
 import torch
 
+from rgm_scene.atomic import atomic_write
 from rgm_scene.config import Config, ConfigError, from_dict, upgrade_legacy
 
 FORMAT = "rgm-scene-checkpoint-v1"
@@ -30,21 +29,8 @@ def save_checkpoint(path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     for stale in path.parent.glob(path.name + ".*.tmp"):  # left by a save that was killed
         stale.unlink(missing_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save({"format": FORMAT, **payload}, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        # mkstemp creates the file 0600; give it the mode an open() would have (0666 less the umask)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path, "wb", fsync=True) as fh:
+        torch.save({"format": FORMAT, **payload}, fh)
 
 
 def read_checkpoint(path, map_location="cpu") -> Tuple[dict, str]:

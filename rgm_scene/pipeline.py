@@ -14,16 +14,14 @@ its src nodes mapped back to the original src frame.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Optional, Tuple
 
 import numpy as np
 import torch
 
+from rgm_scene.atomic import atomic_write
 from rgm_scene.config import ESTIMATORS, REFINEMENTS, Config, MatchingConfig, check_tau
 from rgm_scene.estimators import count_inliers, ransac
 from rgm_scene.geometry import about_point, apply_transform, check_cloud, voxelize
@@ -73,21 +71,13 @@ class PairOutput:
         """Write a sparse copy (entries >= CACHE_FLOOR) and ``meta`` (JSON-able) atomically; the
         temporary name is unique, so concurrent writers never mix their bytes."""
         rows, cols = np.nonzero(self.C >= CACHE_FLOOR)
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, rows=rows.astype(np.int32), cols=cols.astype(np.int32),
-                                    vals=self.C[rows, cols].astype(np.float32), shape=np.array(self.C.shape),
-                                    src_nodes=self.src_nodes, tgt_nodes=self.tgt_nodes, T_init=self.T_init,
-                                    passes=np.array(self.passes), pass_kept=np.array(self.pass_kept),
-                                    t_network=np.array(self.t_network), t_prealign=np.array(self.t_prealign),
-                                    meta=np.array(json.dumps(meta)), **PassEstimate.arrays(self.estimate))
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_write(path, "wb") as fh:
+            np.savez_compressed(fh, rows=rows.astype(np.int32), cols=cols.astype(np.int32),
+                                vals=self.C[rows, cols].astype(np.float32), shape=np.array(self.C.shape),
+                                src_nodes=self.src_nodes, tgt_nodes=self.tgt_nodes, T_init=self.T_init,
+                                passes=np.array(self.passes), pass_kept=np.array(self.pass_kept),
+                                t_network=np.array(self.t_network), t_prealign=np.array(self.t_prealign),
+                                meta=np.array(json.dumps(meta)), **PassEstimate.arrays(self.estimate))
 
     @classmethod
     def from_npz(cls, path) -> Tuple["PairOutput", dict]:

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from rgm_scene.atomic import atomic_write
 from rgm_scene.checkpoint import (config_from_checkpoint, inference_payload, load_checkpoint, load_model_weights,
                                   save_checkpoint)
 from rgm_scene.config import Config, MatchingConfig, flat_keys, to_dict
@@ -384,9 +385,8 @@ def trim_past_resume_point(out_dir: Path, history: List[dict], step: int, log: C
     log_path = out_dir / "train_log.jsonl"
     lines = log_path.read_text().splitlines(keepends=True) if log_path.is_file() else []
     if len(lines) > len(history):
-        tmp = log_path.with_name(log_path.name + ".tmp")   # replaced whole: a stop here loses no line
-        tmp.write_text("".join(lines[:len(history)]))
-        os.replace(tmp, log_path)
+        with atomic_write(log_path, "w") as fh:   # replaced whole: a stop here loses no line
+            fh.write("".join(lines[:len(history)]))
         log(f"resume: dropped {len(lines) - len(history)} line(s) of {log_path} written after last.pt")
     stale = [p for p in (out_dir / EPOCHS_DIR).glob("step_*.pt")
              if p.stem[len("step_"):].isdigit() and int(p.stem[len("step_"):]) > step]

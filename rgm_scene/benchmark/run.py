@@ -23,12 +23,12 @@ import json
 import logging
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
 from typing import Callable, Optional, Sequence, Union
 
+from rgm_scene.atomic import atomic_write
 from rgm_scene import confidence, runtime
 from rgm_scene.benchmark.context import BenchmarkRun, BenchmarkStats, benchmark_records
 from rgm_scene.benchmark.rows import fpfh_rows, rgm_rows
@@ -138,11 +138,8 @@ def run_identity(method: str, cfg: Config, checkpoint_sha256: Optional[str], rot
 
 
 def _write_json_atomic(path: Path, data) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as fh:
+    with atomic_write(path, "w") as fh:
         json.dump(data, fh, indent=2)
-    os.replace(tmp, path)
 
 
 def check_cache_identity(out_dir: Path, ident: dict, replace_stale: bool = False, log=_log.info) -> None:

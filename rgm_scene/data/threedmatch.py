@@ -11,7 +11,6 @@ written by rgm_scene.data.gt_files.
 from __future__ import annotations
 
 import logging
-import os
 import pickle
 import re
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 import torch.utils.data
 
+from rgm_scene.atomic import atomic_write
 from rgm_scene.data.gt_files import read_gt_info, read_gt_log, read_gt_overlap
 from rgm_scene.geometry import (apply_transform, inverse_transform, random_rotation, to_float32,
                                 uniform_rotation, voxelize, yaw_rotation)
@@ -216,12 +216,8 @@ def write_pair_list(records: Sequence[PairRecord], path, ext: str = ".pth") -> N
         data["rot"].append(T[:3, :3].copy())
         data["trans"].append(T[:3, 3:4].copy())
         data["overlap"].append(float(r.overlap))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
+    with atomic_write(path, "wb") as fh:
         pickle.dump(data, fh, protocol=4)
-    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
+from rgm_scene.atomic import atomic_write
 from rgm_scene.data.gt_files import write_gt_info, write_gt_log, write_gt_overlap
 from rgm_scene.synthmatch.scene import (GENERATOR_VERSION, LOW_OVERLAP, SPLITS, ScenePairs, SynthParams,
                                         generate_scene)
@@ -154,9 +155,8 @@ def _write_manifest(root: Path, split: str, entry: dict) -> None:
         manifest = {}
     manifest.update({"generator": GENERATOR_ID, "version": GENERATOR_VERSION})
     manifest.setdefault("splits", {})[split] = entry
-    tmp = root / f".manifest-{os.getpid()}.json"
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    with atomic_write(path, "w") as fh:
+        fh.write(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
 
 def generate_split(root, split: str, num_scenes: Optional[int] = None, seed: int = 0,

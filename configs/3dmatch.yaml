@@ -20,6 +20,7 @@ backbone:
   neighbor_backend: auto
   local_frames: false     # true: KPConv offsets in per-point local frames, rotation-invariant (beyond the paper)
   frame_context_sigma: 0.5   # metres: the frames' reference point, a Gaussian mean of the coarsest level (kpconv/local_frames.py)
+  frame_axes: xyz           # with local_frames: xyz, or normal (height along the normal and distance from it only)
   architecture: [simple, resnetb, resnetb_strided, resnetb, resnetb, resnetb_strided, resnetb, resnetb,
                  resnetb_strided, resnetb, resnetb, nearest_upsample, unary]
 head:

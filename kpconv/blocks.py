@@ -231,11 +231,11 @@ class SimpleBlock(nn.Module):
     def __init__(self, in_dim: int, out_dim: int, level: int, radius: float, sigma: float,
                  num_kernel_points: int = 15, norm: Optional[str] = "instance", groups: int = 32,
                  strided: bool = False, cpu_kernels: bool = True, two_pass_norm: bool = True,
-                 local_frames: bool = False):
+                 local_frames: bool = False, frame_axes: str = "xyz"):
         super().__init__()
         self.level, self.strided = level, strided
         self.conv = KPConv(in_dim, out_dim, radius, sigma, num_kernel_points, cpu_kernels=cpu_kernels,
-                           local_frames=local_frames)
+                           local_frames=local_frames, frame_axes=frame_axes)
         self.norm = Norm(norm, out_dim, groups, two_pass_norm)
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
 
@@ -251,13 +251,13 @@ class ResnetBottleneckBlock(nn.Module):
     def __init__(self, in_dim: int, out_dim: int, level: int, radius: float, sigma: float,
                  num_kernel_points: int = 15, norm: Optional[str] = "instance", groups: int = 32,
                  strided: bool = False, cpu_kernels: bool = True, two_pass_norm: bool = True,
-                 local_frames: bool = False):
+                 local_frames: bool = False, frame_axes: str = "xyz"):
         super().__init__()
         self.level, self.strided, self.cpu_kernels = level, strided, bool(cpu_kernels)
         mid = max(1, out_dim // 4)
         self.unary1 = UnaryBlock(in_dim, mid, level, norm, groups, two_pass_norm=two_pass_norm)
         self.conv = KPConv(mid, mid, radius, sigma, num_kernel_points, cpu_kernels=cpu_kernels,
-                           local_frames=local_frames)
+                           local_frames=local_frames, frame_axes=frame_axes)
         self.conv_norm = Norm(norm, mid, groups, two_pass_norm)
         out_level = level + 1 if strided else level
         self.unary2 = UnaryBlock(mid, out_dim, out_level, norm, groups, activation=False, two_pass_norm=two_pass_norm)

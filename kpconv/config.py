@@ -6,6 +6,9 @@ from typing import List, Optional
 
 # Radius-neighbour searches of build_pyramid (kpconv.neighbors.resolve_backend says which "auto" takes)
 NEIGHBOR_BACKENDS = ("auto", "numba", "torch", "keops")
+# How a KPConv with local frames reads an offset (kpconv.conv.KPConv): in the frame's three axes, or
+# as its distance from the frame's z axis (the normal) and its height along it
+FRAME_AXES = ("xyz", "normal")
 
 
 @dataclass
@@ -39,6 +42,10 @@ class KPFCNConfig:
     # the frames' reference point: the mean of the coarsest level's points of the cloud weighted by
     # a Gaussian of this scale, metres (kpconv.local_frames.reference_points); null: the cloud's centroid
     frame_context_sigma: Optional[float] = 0.5
+    # "normal" drops the frame's in-plane axes, whose choice between two fragments is the least
+    # consistent part of the frame (docs/checkpoint.md): the kernel then sees a neighbourhood as a
+    # spin image does, by height along the normal and distance from it (FRAME_AXES)
+    frame_axes: str = "xyz"
     architecture: List[str] = field(default_factory=lambda: [
         "simple", "resnetb",
         "resnetb_strided", "resnetb", "resnetb",

@@ -37,6 +37,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from kpconv import cpu_kernels as _cpu
+from kpconv.config import FRAME_AXES
 from kpconv.kernel_points import kernel_points as _kernel_points
 from kpconv.local_frames import local_frames
 
@@ -126,7 +127,7 @@ class Influence:
         return self._reverse
 
 
-def _influence_torch(q_points, s_points, neighbors, kp, sigma, dtype, frames=None):
+def _influence_torch(q_points, s_points, neighbors, kp, sigma, dtype, frames=None, radial=False):
     nq, h = neighbors.shape
     k = kp.shape[0]
     s_pad = torch.cat([s_points.to(dtype), s_points.new_full((1, 3), _FAR).to(dtype)], 0)
@@ -139,6 +140,9 @@ def _influence_torch(q_points, s_points, neighbors, kp, sigma, dtype, frames=Non
         rel = s_pad[inds] - q_points[start:start + chunk].to(dtype)[:, None, :]
         if frames is not None:
             rel = torch.einsum("nij,nhj->nhi", frames[start:start + chunk].to(dtype), rel)
+            if radial:
+                rel = torch.stack([torch.hypot(rel[..., 0], rel[..., 1]), torch.zeros_like(rel[..., 1]),
+                                   rel[..., 2]], -1)
         rel = rel.reshape(-1, 3)
         # ||rel - k||^2 = |rel|^2 - 2 rel.k + |k|^2: no (n,H,K,3) temporary; then the influence
         # max(0, 1 - d / sigma) in place, one (n*H, K) buffer in all.
@@ -151,19 +155,24 @@ def _influence_torch(q_points, s_points, neighbors, kp, sigma, dtype, frames=Non
 @torch.no_grad()
 def kpconv_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor,
                      kernel_points: torch.Tensor, sigma: float, dtype: torch.dtype = torch.float32,
-                     cpu_kernels: bool = True, frames: Optional[torch.Tensor] = None) -> Influence:
+                     cpu_kernels: bool = True, frames: Optional[torch.Tensor] = None,
+                     radial: bool = False) -> Influence:
     """Influence weights max(0, 1 - ||(s_j - q_i) - k_m|| / sigma) of every (query, neighbour slot,
     kernel point), shadow slots 0, and the real-neighbour counts.
 
     q_points (Nq,3), s_points (Ns,3), kernel_points (K,3) metres; neighbors (Nq,H) int64 into
     s_points, shadow = Ns; sigma metres; frames: None, or (Nq,3,3) per-query frames
-    (kpconv.local_frames), the offset then read as frames[i] @ (s_j - q_i).
+    (kpconv.local_frames), the offset then read as frames[i] @ (s_j - q_i); radial (with frames):
+    that offset (x, y, z) read as (sqrt(x^2 + y^2), 0, z), its distance from the frame's z axis and
+    its height along it, so the frames' x and y axes play no part.
     -> Influence with weights (Nq,H,K) in `dtype`.
     """
     _check_geometry(q_points, s_points, neighbors, kernel_points, sigma)
     if frames is not None and (not isinstance(frames, torch.Tensor) or frames.shape != (q_points.shape[0], 3, 3)):
         raise ValueError(f"frames must be a ({q_points.shape[0]}, 3, 3) tensor, got "
                          f"{tuple(frames.shape) if isinstance(frames, torch.Tensor) else type(frames).__name__}")
+    if radial and frames is None:
+        raise ValueError("radial offsets need frames (the axis they are measured from)")
     nq, h = neighbors.shape
     k = kernel_points.shape[0]
     ns = s_points.shape[0]
@@ -175,7 +184,7 @@ def kpconv_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: 
         args = (q_points.contiguous().numpy(), s_points.contiguous().numpy(), neighbors.numpy(),
                 np.ascontiguousarray(kernel_points.detach().cpu().double().numpy().T), float(sigma),
                 np.ascontiguousarray(frames.detach().cpu().double().numpy()) if frames is not None
-                else np.zeros((1, 3, 3)), frames is not None)
+                else np.zeros((1, 3, 3)), frames is not None, bool(radial))
         slot_offsets = np.zeros(nq * h + 1, np.int64)
         kernel_index = np.empty(0, np.int16 if k < 2 ** 15 else np.int64)
         values = np.empty(0, _NUMPY_DTYPES[dtype])
@@ -189,7 +198,7 @@ def kpconv_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: 
     if nq == 0 or h == 0:
         weights = q_points.new_zeros((nq, h, k), dtype=dtype)
     else:
-        weights = _influence_torch(q_points, s_points, neighbors, kernel_points, sigma, dtype, frames)
+        weights = _influence_torch(q_points, s_points, neighbors, kernel_points, sigma, dtype, frames, radial)
     return Influence(neighbors, counts, ns, k, dtype, weights=weights)
 
 
@@ -217,16 +226,17 @@ class InfluenceCache:
         return entry[4]
 
     def get(self, q_points, s_points, neighbors, kernel_points, sigma: float, dtype,
-            cpu_kernels: bool = True, q_refs: Optional[torch.Tensor] = None) -> Influence:
+            cpu_kernels: bool = True, q_refs: Optional[torch.Tensor] = None, radial: bool = False) -> Influence:
         """The Influence of these inputs (arguments as kpconv_influence), computed on first request;
         with q_refs (the queries' reference points), in their local frames (shared alike)."""
         key = (id(q_points), id(s_points), id(neighbors), tuple(kernel_points.detach().flatten().tolist()),
-               float(sigma), dtype, bool(cpu_kernels), None if q_refs is None else id(q_refs))
+               float(sigma), dtype, bool(cpu_kernels), None if q_refs is None else id(q_refs), bool(radial))
         entry = self._entries.get(key)
         if entry is None or entry[0] is not q_points or entry[1] is not s_points or entry[2] is not neighbors \
                 or entry[3] is not q_refs:
             frames = None if q_refs is None else self.frames(q_points, s_points, neighbors, q_refs, cpu_kernels)
-            infl = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames)
+            infl = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames,
+                                    radial)
             entry = (q_points, s_points, neighbors, q_refs, infl)
             self._entries[key] = entry
             self.computed += 1
@@ -258,13 +268,14 @@ class _ContractCPU(torch.autograd.Function):
 def kpconv(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tensor, s_feats: torch.Tensor,
            kernel_points: torch.Tensor, weight: torch.Tensor, sigma: float, average: bool = True,
            influence: Optional[Influence] = None, cpu_kernels: bool = True,
-           frames: Optional[torch.Tensor] = None) -> torch.Tensor:
+           frames: Optional[torch.Tensor] = None, radial: bool = False) -> torch.Tensor:
     """Rigid KPConv.
 
     q_points (Nq,3), s_points (Ns,3) metres; neighbors (Nq,H) int64 into s_points, shadow = Ns;
     s_feats (Ns,C_in); kernel_points (K,3) metres (already scaled by the radius); weight (K,C_in,C_out);
     sigma metres. influence: precomputed kpconv_influence of these inputs in s_feats' dtype
-    (InfluenceCache), else computed here (in `frames`, (Nq,3,3) per-query local frames, if given).
+    (InfluenceCache), else computed here (in `frames`, (Nq,3,3) per-query local frames, if given,
+    with radial offsets if `radial`: kpconv_influence).
     cpu_kernels: the Numba path for CPU tensors.
     -> (Nq, C_out), dtype of s_feats.
     """
@@ -274,7 +285,8 @@ def kpconv(q_points: torch.Tensor, s_points: torch.Tensor, neighbors: torch.Tens
     if influence is not None and frames is not None:
         raise ValueError("pass frames or a precomputed influence, not both (the influence already holds its frames)")
     if influence is None:  # validates the geometry (the cache did, when it computed `influence`)
-        influence = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames)
+        influence = kpconv_influence(q_points, s_points, neighbors, kernel_points, sigma, dtype, cpu_kernels, frames,
+                                     radial)
     _check_features(s_points, s_feats, kernel_points, weight)
     if influence.shape != (*neighbors.shape, kernel_points.shape[0]) or influence.dtype != dtype:
         raise ValueError(f"influence of shape {influence.shape} ({influence.dtype}) does not "
@@ -308,12 +320,16 @@ class KPConv(nn.Module):
     cpu_kernels: use the Numba kernels for CPU tensors (False: torch ops everywhere).
     local_frames: read each query's neighbour offsets in its local frame (kpconv.local_frames), which
     makes the layer invariant to a rigid motion of its input; forward then needs q_refs.
+    frame_axes (with local_frames, FRAME_AXES): "xyz" reads the offset in all three axes of the
+    frame; "normal" in cylindrical coordinates about its z axis only (kpconv_influence's radial).
     """
 
     def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float,
                  num_kernel_points: int = 15, average: bool = True, cpu_kernels: bool = True,
-                 local_frames: bool = False):
+                 local_frames: bool = False, frame_axes: str = "xyz"):
         super().__init__()
+        if frame_axes not in FRAME_AXES:
+            raise ValueError(f"frame_axes must be one of {', '.join(FRAME_AXES)}, got {frame_axes!r}")
         for name, v in (("in_channels", in_channels), ("out_channels", out_channels)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -322,6 +338,7 @@ class KPConv(nn.Module):
         self.in_channels, self.out_channels = in_channels, out_channels
         self.radius, self.sigma, self.average = float(radius), float(sigma), bool(average)
         self.cpu_kernels, self.local_frames = bool(cpu_kernels), bool(local_frames)
+        self.radial = self.local_frames and frame_axes == "normal"
         self.register_buffer("kernel_points", torch.from_numpy(np.array(_kernel_points(num_kernel_points, radius))))
         self.weight = nn.Parameter(torch.empty(num_kernel_points, in_channels, out_channels))
         self.reset_parameters()
@@ -341,12 +358,14 @@ class KPConv(nn.Module):
         infl, frames = None, None
         if cache is not None:
             infl = cache.get(q_points, s_points, neighbors, self.kernel_points, self.sigma, s_feats.dtype,
-                             self.cpu_kernels, refs)
+                             self.cpu_kernels, refs, self.radial)
         elif refs is not None:
             frames = local_frames(q_points, s_points, neighbors, refs, self.cpu_kernels)
         return kpconv(q_points, s_points, neighbors, s_feats, self.kernel_points, self.weight,
-                      self.sigma, self.average, influence=infl, cpu_kernels=self.cpu_kernels, frames=frames)
+                      self.sigma, self.average, influence=infl, cpu_kernels=self.cpu_kernels, frames=frames,
+                      radial=self.radial and infl is None)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, K={self.weight.shape[0]}, radius={self.radius:g}, "
-                f"sigma={self.sigma:g}, average={self.average}" + (", local_frames" if self.local_frames else ""))
+                f"sigma={self.sigma:g}, average={self.average}" + (", local_frames" if self.local_frames else "")
+                + (" (radial)" if self.radial else ""))

@@ -29,8 +29,8 @@ _CHUNK = 64  # queries per parallel task of the influence kernels
 
 
 @nb.njit(cache=True)
-def _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, fill, slot_offsets,
-                     kernel_index, weights):
+def _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, radial, fill,
+                     slot_offsets, kernel_index, weights):
     """Queries [ch*_CHUNK, (ch+1)*_CHUNK) of influence_kernel. Serial on purpose: its buffer must
     not live inside a prange body, where Numba may hoist or share an allocation between threads."""
     nq, h = neighbors.shape
@@ -57,6 +57,8 @@ def _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, frames,
                 rx, ry, rz = (frames[i, 0, 0] * rx + frames[i, 0, 1] * ry + frames[i, 0, 2] * rz,
                               frames[i, 1, 0] * rx + frames[i, 1, 1] * ry + frames[i, 1, 2] * rz,
                               frames[i, 2, 0] * rx + frames[i, 2, 1] * ry + frames[i, 2, 2] * rz)
+                if radial:  # cylindrical: distance from the frame's z axis, height along it
+                    rx, ry = math.sqrt(rx * rx + ry * ry), 0.0
             for m in range(k):  # contiguous over m: vectorised
                 dx = rx - kx[m]
                 dy = ry - ky[m]
@@ -83,14 +85,15 @@ def _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, frames,
 
 
 @nb.njit(parallel=True, cache=True)
-def influence_kernel(q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, fill, slot_offsets,
-                     kernel_index, weights):
+def influence_kernel(q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, radial, fill,
+                     slot_offsets, kernel_index, weights):
     """Sparse linear KPConv influence max(0, 1 - ||(s_j - q_i) - k_m|| / sigma), in two calls.
 
     q_points (Nq, 3), s_points (Ns, 3) metres; kernel_t (3, K) float64 kernel points (transposed);
     neighbors (Nq, H) int64, shadow = Ns. use_frames: the offset is first expressed in query i's
     frame, frames[i] @ (s_j - q_i) with frames (Nq, 3, 3) float64 (kpconv.local_frames); otherwise
-    frames is not read (any float64 (1, 3, 3) array). fill=False: slot_offsets[p + 1] = number of kernel points
+    frames is not read (any float64 (1, 3, 3) array). radial (with use_frames): the framed offset
+    (x, y, z) is then read as (sqrt(x^2 + y^2), 0, z), so the x and y axes play no part. fill=False: slot_offsets[p + 1] = number of kernel points
     closer than sigma to the neighbour in slot p = i*H + h (0 for a shadow); the caller cumulates
     them into offsets (slot_offsets[0] = 0). fill=True: writes, for each slot, its entries t in
     [slot_offsets[p], slot_offsets[p + 1]): kernel point kernel_index[t] (ascending) and weight
@@ -100,8 +103,8 @@ def influence_kernel(q_points, s_points, neighbors, kernel_t, sigma, frames, use
     """
     nchunks = (neighbors.shape[0] + _CHUNK - 1) // _CHUNK
     for ch in nb.prange(nchunks):
-        _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, fill, slot_offsets,
-                         kernel_index, weights)
+        _influence_chunk(ch, q_points, s_points, neighbors, kernel_t, sigma, frames, use_frames, radial, fill,
+                         slot_offsets, kernel_index, weights)
 
 
 @nb.njit(parallel=True, cache=True)

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from kpconv.blocks import NORMS, NearestUpsampleBlock, ResnetBottleneckBlock, SimpleBlock, UnaryBlock
-from kpconv.config import KPFCNConfig
+from kpconv.config import FRAME_AXES, KPFCNConfig
 from kpconv.conv import InfluenceCache
 from kpconv.local_frames import reference_points
 
@@ -49,6 +49,8 @@ def _plan(cfg: KPFCNConfig) -> List[_Step]:
     sigma = cfg.frame_context_sigma
     if sigma is not None and (isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not sigma > 0):
         raise ValueError(f"KPFCNConfig.frame_context_sigma must be > 0 or None, got {sigma!r}")
+    if cfg.frame_axes not in FRAME_AXES:
+        raise ValueError(f"KPFCNConfig.frame_axes must be one of {', '.join(FRAME_AXES)}, got {cfg.frame_axes!r}")
     if cfg.norm not in NORMS:
         raise ValueError(f"KPFCNConfig.norm must be one of {', '.join(NORMS)}, got {cfg.norm!r}")
     arch = cfg.architecture
@@ -112,7 +114,8 @@ class KPFCN(nn.Module):
             conv_args = dict(radius=cfg.conv_radius * dl, sigma=cfg.kp_extent * dl,
                              num_kernel_points=cfg.num_kernel_points, norm=cfg.norm, groups=cfg.group_norm_groups,
                              strided=st.name.endswith("_strided"), cpu_kernels=cfg.cpu_kernels,
-                             two_pass_norm=cfg.two_pass_norm, local_frames=cfg.local_frames)
+                             two_pass_norm=cfg.two_pass_norm, local_frames=cfg.local_frames,
+                             frame_axes=cfg.frame_axes)
             if st.name == "nearest_upsample":
                 blocks.append(NearestUpsampleBlock(st.level_out))
             elif st.name == "unary":

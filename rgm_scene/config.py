@@ -15,7 +15,7 @@ from typing import List, Optional
 
 import yaml
 
-from kpconv.config import NEIGHBOR_BACKENDS
+from kpconv.config import FRAME_AXES, NEIGHBOR_BACKENDS
 from kpconv.config import KPFCNConfig as BackboneConfig
 from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES, check_group_order
 
@@ -306,6 +306,8 @@ class Config:
                f"must be one of {', '.join(NEIGHBOR_BACKENDS)}, got {self.backbone.neighbor_backend!r}")
         fs = self.backbone.frame_context_sigma
         _check(fs is None or fs > 0, "backbone.frame_context_sigma", f"must be > 0 (metres) or null, got {fs!r}")
+        _check(self.backbone.frame_axes in FRAME_AXES, "backbone.frame_axes",
+               f"must be one of {', '.join(FRAME_AXES)}, got {self.backbone.frame_axes!r}")
         nl = self.backbone.neighbor_limits
         _check(nl is None or len(nl) == self.backbone.num_layers, "backbone.neighbor_limits",
                f"needs one limit per layer ({self.backbone.num_layers})")
@@ -400,7 +402,7 @@ def from_dict(cls, data: dict, prefix: str = "", require_all: bool = False):
 # What a stored config written before a key existed meant by its absence: the values that
 # reproduce the behaviour the checkpoint was trained and benchmarked with.
 LEGACY_DEFAULTS = {
-    "backbone": {"local_frames": False, "frame_context_sigma": 0.5},
+    "backbone": {"local_frames": False, "frame_context_sigma": 0.5, "frame_axes": "xyz"},
     "train": {"keep_epoch_weights": False},
     "head": {"sinkhorn_slack": "ot"},
     "loss": {"supervise_slack": True, "ignore_radius": 0.0},

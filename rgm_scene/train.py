@@ -165,8 +165,8 @@ def resume_config_changes(ckpt: dict, cfg: Config, path="checkpoint") -> List[st
 def init_weights(model: torch.nn.Module, path, device, cfg: Optional[Config] = None) -> None:
     """Load the weights of checkpoint ``path`` into ``model`` (fine-tuning); the checkpoint must be of
     the same architecture (a mismatch names the first tensor), and, given the run's cfg, of the same
-    backbone.local_frames (no tensor tells the two apart, but their weights read offsets in other
-    axes). Its optimiser state is not used."""
+    backbone.local_frames, and with them the same frame_context_sigma and frame_axes (no tensor
+    tells these apart, but their weights read offsets in other axes). Its optimiser state is not used."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"train.init_from: checkpoint not found: {path}")
@@ -177,9 +177,10 @@ def init_weights(model: torch.nn.Module, path, device, cfg: Optional[Config] = N
         if have != cfg.backbone.local_frames:
             raise ValueError(f"train.init_from: {path} was trained with backbone.local_frames: {str(have).lower()}, "
                              f"this config has {str(cfg.backbone.local_frames).lower()}")
-        if have and stored.frame_context_sigma != cfg.backbone.frame_context_sigma:
-            raise ValueError(f"train.init_from: {path} was trained with backbone.frame_context_sigma: "
-                             f"{stored.frame_context_sigma}, this config has {cfg.backbone.frame_context_sigma}")
+        for key in ("frame_context_sigma", "frame_axes") if have else ():
+            if getattr(stored, key) != getattr(cfg.backbone, key):
+                raise ValueError(f"train.init_from: {path} was trained with backbone.{key}: "
+                                 f"{getattr(stored, key)}, this config has {getattr(cfg.backbone, key)}")
     load_model_weights(model, ckpt, path)
 
 

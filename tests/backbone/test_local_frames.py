@@ -121,6 +121,58 @@ def test_influence_in_frames_matches_naive_loop(cpu_kernels):
                          0.08, frames=torch.eye(3))
 
 
+def _in_plane_turns(frames, angles):
+    """frames (N, 3, 3) with x and y turned about their own z by angles (N,) radians (z kept)."""
+    c, s = np.cos(angles), np.sin(angles)
+    turn = np.zeros((len(angles), 3, 3))
+    turn[:, 0, 0], turn[:, 0, 1], turn[:, 1, 0], turn[:, 1, 1], turn[:, 2, 2] = c, s, -s, c, 1.0
+    return turn @ frames
+
+
+@pytest.mark.parametrize("cpu_kernels", [True, False])
+def test_radial_influence_matches_naive_loop_and_ignores_the_in_plane_axes(cpu_kernels):
+    """frame_axes "normal": the offset read as (distance from the frame's z, 0, height along z), so
+    turning each frame about its own z changes no weight, where the xyz reading changes most."""
+    rng = np.random.default_rng(5)
+    q = rng.uniform(0, 0.3, (40, 3))
+    s = rng.uniform(0, 0.3, (60, 3))
+    nb = np.argsort(np.linalg.norm(q[:, None] - s[None], axis=2), 1)[:, :12]
+    nb[:, -2:] = len(s)                                                    # two shadow slots each
+    frames = Rotation.random(40, random_state=6).as_matrix()
+    kp = kernel_points(15, 0.1).astype(np.float64)
+    ref = np.zeros(nb.shape + (15,))
+    for i in range(40):
+        for h in range(10):
+            x, y, z = frames[i] @ (s[nb[i, h]] - q[i])
+            ref[i, h] = np.maximum(0, 1 - np.linalg.norm(np.array([np.hypot(x, y), 0.0, z]) - kp, axis=1) / 0.08)
+    assert 0.05 < (ref > 0).mean() < 0.9
+
+    def weights(f, radial):
+        return kpconv_influence(torch.from_numpy(q), torch.from_numpy(s), torch.from_numpy(nb), torch.from_numpy(kp),
+                                0.08, torch.float64, cpu_kernels=cpu_kernels, frames=torch.from_numpy(f),
+                                radial=radial).weights.numpy()
+    np.testing.assert_allclose(weights(frames, True), ref, atol=1e-12)
+    spun = _in_plane_turns(frames, rng.uniform(0, 2 * np.pi, 40))
+    np.testing.assert_allclose(weights(spun, True), ref, atol=1e-12)
+    assert np.abs(weights(spun, False) - weights(frames, False)).max() > 0.3
+    with pytest.raises(ValueError, match="radial offsets need frames"):
+        kpconv_influence(torch.from_numpy(q), torch.from_numpy(s), torch.from_numpy(nb), torch.from_numpy(kp),
+                         0.08, radial=True)
+
+
+def test_frame_axes_is_checked():
+    with pytest.raises(ValueError, match="frame_axes must be one of xyz, normal"):
+        KPConv(2, 3, 0.1, 0.08, local_frames=True, frame_axes="cylinder")
+    with pytest.raises(ValueError, match="KPFCNConfig.frame_axes must be one of"):
+        KPFCN(KPFCNConfig(**SMALL, local_frames=True, frame_axes="z"))
+    radial = KPFCN(KPFCNConfig(**SMALL, local_frames=True, frame_axes="normal"))
+    convs = [m for m in radial.modules() if isinstance(m, KPConv)]
+    assert convs and all(m.radial for m in convs)
+    # without frames there is no axis to measure from: the setting is not read
+    assert not any(m.radial for m in KPFCN(KPFCNConfig(**SMALL, frame_axes="normal")).modules()
+                   if isinstance(m, KPConv))
+
+
 def test_cache_shares_frames_per_table_and_keeps_plain_apart(corner_pyramid):
     """Two convolutions on one table share its frames; the same table without reference points is
     another influence (the plain one); passing frames beside an influence is refused."""
@@ -158,21 +210,23 @@ def corner_pyramid():
                          neighbor_limits=[38, 36, 36, 38])
 
 
-def _features_after_turn(pyr, local, cpu_kernels=True, share_influence=True, sigma=0.5):
+def _features_after_turn(pyr, local, cpu_kernels=True, share_influence=True, sigma=0.5, frame_axes="xyz"):
     rotations = [torch.from_numpy(Rotation.random(random_state=k).as_matrix()).float() for k in (1, 2)]
     shifts = [torch.tensor([1.0, -2.0, 0.5]), torch.tensor([-3.0, 0.0, 2.0])]
     cfg = KPFCNConfig(**SMALL, local_frames=local, cpu_kernels=cpu_kernels, share_influence=share_influence,
-                      frame_context_sigma=sigma)
+                      frame_context_sigma=sigma, frame_axes=frame_axes)
     torch.manual_seed(0)
     net = KPFCN(cfg).eval()
     with torch.no_grad():
         return net(pyr), net(_turned(pyr, rotations, shifts))
 
 
-@pytest.mark.parametrize("cpu_kernels,share_influence,sigma", [(True, True, 0.5), (False, False, 0.5),
-                                                               (True, True, None)])
-def test_kpfcn_with_frames_is_invariant_to_turning_each_cloud(corner_pyramid, cpu_kernels, share_influence, sigma):
-    a, b = _features_after_turn(corner_pyramid, True, cpu_kernels, share_influence, sigma)
+@pytest.mark.parametrize("cpu_kernels,share_influence,sigma,axes", [
+    (True, True, 0.5, "xyz"), (False, False, 0.5, "xyz"), (True, True, None, "xyz"),
+    (True, True, 0.5, "normal"), (False, False, 0.5, "normal")])
+def test_kpfcn_with_frames_is_invariant_to_turning_each_cloud(corner_pyramid, cpu_kernels, share_influence, sigma,
+                                                               axes):
+    a, b = _features_after_turn(corner_pyramid, True, cpu_kernels, share_influence, sigma, axes)
     cos = torch.nn.functional.cosine_similarity(a, b, dim=1)
     # Exact up to float32 rounding, except downstream of the few queries whose reference point lies
     # almost in their tangent plane (the sign of z is a coin there): a fifth of the outputs, by the

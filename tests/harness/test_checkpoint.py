@@ -71,7 +71,8 @@ def test_upgrade_legacy_fills_only_missing_keys():
     assert new["head"] == {"in_dim": 16, "sinkhorn_slack": "ot"}
     assert new["loss"] == {"type": "ce", "ignore_radius": 0.2, "supervise_slack": True}
     assert new["matching"] == {"min_score": 0.0}
-    assert new["backbone"] == {"local_frames": False, "frame_context_sigma": 0.5} and new["train"] == {"keep_epoch_weights": False}
+    assert new["backbone"] == {"local_frames": False, "frame_context_sigma": 0.5, "frame_axes": "xyz"}
+    assert new["train"] == {"keep_epoch_weights": False}
     assert old == {"head": {"in_dim": 16}, "loss": {"type": "ce", "ignore_radius": 0.2}}, "input changed"
     assert set(LEGACY_DEFAULTS) == {"head", "loss", "matching", "backbone", "train"}
 

@@ -116,7 +116,8 @@ def test_wrong_type_and_value(tmp_path):
                                          ("loss", "ignore_radius"), ("matching", "min_score"),
                                          ("matching", "refine"), ("matching", "icp_distance_voxels"),
                                          ("matching", "icp_max_iteration"), ("backbone", "neighbor_backend"),
-                                         ("backbone", "local_frames"), ("backbone", "frame_context_sigma")])
+                                         ("backbone", "local_frames"), ("backbone", "frame_context_sigma"),
+                                         ("backbone", "frame_axes")])
 def test_new_keys_are_required_in_yaml(tmp_path, section, key):
     # The legacy values fill in only for stored checkpoint configs, never for a YAML file.
     d = _base()
@@ -126,6 +127,7 @@ def test_new_keys_are_required_in_yaml(tmp_path, section, key):
 
 
 @pytest.mark.parametrize("section,key,value", [("head", "sinkhorn_slack", "dustbin"),
+                                               ("backbone", "frame_axes", "cylinder"),
                                                ("loss", "ignore_radius", -0.1),
                                                ("loss", "supervise_slack", "yes"),
                                                ("matching", "min_score", 1.0),

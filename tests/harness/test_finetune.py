@@ -127,6 +127,11 @@ def test_init_from_loads_the_checkpoint_weights_and_a_missing_one_is_an_error(tm
                                          backbone={"local_frames": True, "frame_context_sigma": 0.3}))
     with pytest.raises(ValueError, match="frame_context_sigma: 0.5, this config has 0.3"):
         start_state(other, resume=False, log=lambda *_: None)
+    # ... or read in other axes of its frames (the radial reading drops x and y)
+    radial = load_config(tiny_config_file(tmp_path / "lf", root, train={"init_from": lf_ckpt},
+                                          backbone={"local_frames": True, "frame_axes": "normal"}))
+    with pytest.raises(ValueError, match="backbone.frame_axes: xyz, this config has normal"):
+        start_state(radial, resume=False, log=lambda *_: None)
 
 
 def test_val_rotated_logs_the_rotated_figures(tmp_path, tiny_setup):

@@ -361,3 +361,22 @@ def test_lrf_config_is_the_width32_default_in_local_frames():
     assert lrf.train.init_from is None and lrf.train.val_rotated and lrf.train.keep_epoch_weights
     assert dataclasses.replace(lrf.train, out_dir=base.train.out_dir, val_rotated=False,
                                keep_epoch_weights=False) == base.train
+
+
+def test_kept_normal_axes_weights_are_the_rule_s_epoch_of_their_run():
+    """training/synthmatch_w32_lrf_normal/chosen_step_12900.pt (docs/checkpoint.md): the run's config
+    with frame_axes normal, at the epoch of the highest plain val RR in its log (ties to the later),
+    and that log is the file's own history up to it."""
+    import json
+
+    from rgm_scene.checkpoint import config_from_checkpoint, load_checkpoint
+
+    folder = CONFIGS.parent / "training" / "synthmatch_w32_lrf_normal"
+    ckpt = load_checkpoint(folder / "chosen_step_12900.pt")
+    cfg = config_from_checkpoint(ckpt, "chosen_step_12900.pt")
+    assert cfg.backbone == load_config(CONFIGS / "synthmatch_w32_lrf_normal.yaml").backbone
+    assert cfg.backbone.local_frames and cfg.backbone.frame_axes == "normal"
+    rows = [json.loads(line) for line in (folder / "train_log.jsonl").read_text().splitlines()]
+    best = max(range(len(rows)), key=lambda i: (rows[i]["val_RR"], i))
+    assert ckpt["step"] == rows[best]["step"] == 12900 and len(rows) == 45
+    assert [r["step"] for r in ckpt["history"]] == [r["step"] for r in rows[:best + 1]]

@@ -363,7 +363,7 @@ class KPConv(nn.Module):
             frames = local_frames(q_points, s_points, neighbors, refs, self.cpu_kernels)
         return kpconv(q_points, s_points, neighbors, s_feats, self.kernel_points, self.weight,
                       self.sigma, self.average, influence=infl, cpu_kernels=self.cpu_kernels, frames=frames,
-                      radial=self.radial and infl is None)
+                      radial=self.radial)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, K={self.weight.shape[0]}, radius={self.radius:g}, "

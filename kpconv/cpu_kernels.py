@@ -93,9 +93,10 @@ def influence_kernel(q_points, s_points, neighbors, kernel_t, sigma, frames, use
     neighbors (Nq, H) int64, shadow = Ns. use_frames: the offset is first expressed in query i's
     frame, frames[i] @ (s_j - q_i) with frames (Nq, 3, 3) float64 (kpconv.local_frames); otherwise
     frames is not read (any float64 (1, 3, 3) array). radial (with use_frames): the framed offset
-    (x, y, z) is then read as (sqrt(x^2 + y^2), 0, z), so the x and y axes play no part. fill=False: slot_offsets[p + 1] = number of kernel points
-    closer than sigma to the neighbour in slot p = i*H + h (0 for a shadow); the caller cumulates
-    them into offsets (slot_offsets[0] = 0). fill=True: writes, for each slot, its entries t in
+    (x, y, z) is then read as (sqrt(x^2 + y^2), 0, z), so the x and y axes play no part.
+    fill=False: slot_offsets[p + 1] = number of kernel points closer than sigma to the neighbour in
+    slot p = i*H + h (0 for a shadow); the caller cumulates them into offsets (slot_offsets[0] = 0).
+    fill=True: writes, for each slot, its entries t in
     [slot_offsets[p], slot_offsets[p + 1]): kernel point kernel_index[t] (ascending) and weight
     weights[t]. Both calls keep the same kernel points (squared distance < sigma^2, computed alike),
     so the counts match. Distances in float64 from the stored coordinates, rounded to weights'

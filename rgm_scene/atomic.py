@@ -7,6 +7,17 @@ import tempfile
 from pathlib import Path
 from typing import IO, Iterator
 
+_SUFFIX = ".tmp"   # a temporary of ``path`` is named <path.name>.<random><_SUFFIX>
+
+
+def remove_stale_temporaries(path) -> None:
+    """Remove the temporaries of ``path`` that an atomic_write killed mid-write left behind. Only for
+    a file with a single writer (a checkpoint): another writer's temporary would go too."""
+    path = Path(path)
+    if path.parent.is_dir():
+        for stale in path.parent.glob(path.name + ".*" + _SUFFIX):
+            stale.unlink(missing_ok=True)
+
 
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "wb", fsync: bool = False) -> Iterator[IO]:
@@ -19,7 +30,7 @@ def atomic_write(path, mode: str = "wb", fsync: bool = False) -> Iterator[IO]:
         raise ValueError(f"mode must be 'w' or 'wb', got {mode!r}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=_SUFFIX, dir=path.parent)
     try:
         with os.fdopen(fd, mode) as fh:
             yield fh

@@ -13,7 +13,7 @@ from typing import Tuple
 
 import torch
 
-from rgm_scene.atomic import atomic_write
+from rgm_scene.atomic import atomic_write, remove_stale_temporaries
 from rgm_scene.config import Config, ConfigError, from_dict, upgrade_legacy
 
 FORMAT = "rgm-scene-checkpoint-v1"
@@ -25,10 +25,7 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(path, payload: dict) -> None:
     """Write ``payload`` (plus the format tag) to ``path`` via a temporary file and os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for stale in path.parent.glob(path.name + ".*.tmp"):  # left by a save that was killed
-        stale.unlink(missing_ok=True)
+    remove_stale_temporaries(path)   # left by a save that was killed
     with atomic_write(path, "wb", fsync=True) as fh:
         torch.save({"format": FORMAT, **payload}, fh)
 

@@ -28,8 +28,8 @@ from os import PathLike
 from pathlib import Path
 from typing import Callable, Optional, Sequence, Union
 
-from rgm_scene.atomic import atomic_write
 from rgm_scene import confidence, runtime
+from rgm_scene.atomic import atomic_write
 from rgm_scene.benchmark.context import BenchmarkRun, BenchmarkStats, benchmark_records
 from rgm_scene.benchmark.rows import fpfh_rows, rgm_rows
 from rgm_scene.config import (ESTIMATORS, Config, check_rotation_args, check_tau, check_voxel_tie, with_matching,

@@ -38,3 +38,14 @@ def test_other_modes_are_refused(tmp_path):
         with atomic_write(tmp_path / "x", "a"):
             pass
     assert not (tmp_path / "x").exists()
+
+
+def test_stale_temporaries_of_one_file_only_are_removed(tmp_path):
+    from rgm_scene.atomic import remove_stale_temporaries
+
+    for name in ("last.pt.k3j2.tmp", "last.pt", "best.pt.x1.tmp", "last.pt.bak"):
+        (tmp_path / name).write_bytes(b"x")
+    remove_stale_temporaries(tmp_path / "last.pt")
+    assert sorted(os.listdir(tmp_path)) == ["best.pt.x1.tmp", "last.pt", "last.pt.bak"]
+    remove_stale_temporaries(tmp_path / "none" / "last.pt")   # no folder yet: nothing to remove
+    assert not (tmp_path / "none").exists()

@@ -308,6 +308,30 @@ def test_w32_fold_configs_are_the_rot15_runs_from_the_width32_default(fold):
     assert w32.backbone == shipped.backbone and w32.head == shipped.head
 
 
+def test_scratch_fold_config_is_the_real_only_fine_tune_from_random_weights_on_the_synthmatch_schedule():
+    """configs/real_fold_A_w32_scratch.yaml: the real-only width-32 fold A run with no start weights,
+    on the from-scratch width-32 SynthMatch run's optimiser (lr, its two x0.2 steps at the same
+    shares of the run, its 13,500 steps); data, model, loss and matching unchanged."""
+    import dataclasses
+
+    scratch, base = (load_config(CONFIGS / f"real_fold_A_w32{s}.yaml") for s in ("_scratch", ""))
+    synth = load_config(CONFIGS / "synthmatch_w32.yaml").train
+    assert base.train.init_from is not None and scratch.train.init_from is None
+    assert (scratch.train.lr, scratch.train.lr_gamma) == (synth.lr, synth.lr_gamma)
+    steps = scratch.train.epochs * scratch.train.max_steps_per_epoch
+    assert steps == synth.epochs * synth.max_steps_per_epoch == 13_500
+    shares = [m / e.epochs for e in (scratch.train, synth) for m in e.milestones]
+    assert np.allclose(shares[:2], shares[2:], atol=0.03)
+    assert scratch.train.out_dir == "training/real_fold_A_w32_scratch" and scratch.train.keep_epoch_weights
+    assert dataclasses.replace(scratch.train, init_from=base.train.init_from, lr=base.train.lr,
+                               lr_gamma=base.train.lr_gamma, milestones=base.train.milestones,
+                               epochs=base.train.epochs, out_dir=base.train.out_dir,
+                               keep_epoch_weights=base.train.keep_epoch_weights) == base.train
+    assert (scratch.backbone, scratch.head, scratch.loss, scratch.matching, scratch.data) == \
+        (base.backbone, base.head, base.loss, base.matching, base.data)
+    assert scratch.data.mix_root is None
+
+
 def test_w32_yaw_config_is_the_heading_run_at_width32_in_half_the_steps():
     """configs/synthmatch_w32_yaw.yaml: configs/synthmatch_yaw.yaml at width 32, from the shipped
     width-32 checkpoint, 15 epochs with the lr steps moved in proportion."""

@@ -42,7 +42,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from rgm_scene.config import ESTIMATORS, Config
 from rgm_scene.data.gt_files import read_gt_log
-from rgm_scene.data.threedmatch import FRAGMENT_EXTENSIONS, list_scenes, load_benchmark
+from rgm_scene.data.threedmatch import FRAGMENT_EXTENSIONS, every_nth, list_scenes, load_benchmark
 from rgm_scene.paths import default_checkpoint
 from rgm_scene.report import _cm, _deg, _pct, interval_note, pct_ci
 from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES
@@ -137,8 +137,7 @@ def subset_lists(benchmark_root: Path, split: str, every: int, out: Path) -> Pat
                 (dst / "gt_overlap.log").write_bytes(data)
     # the copied blocks must read back as the official pairs: same order, every Nth
     full, part = load_benchmark(benchmark_root, split), load_benchmark(root, split)
-    want = [(r.scene, r.i, r.j) for s in dict.fromkeys(r.scene for r in full)
-            for r in [x for x in full if x.scene == s][::every]]
+    want = [(r.scene, r.i, r.j) for r in every_nth(full, every)]
     if [(r.scene, r.i, r.j) for r in part] != want:
         raise RuntimeError(f"{root / split}: the subset lists do not read back as every {every}th official pair")
     return root

@@ -203,6 +203,9 @@ def benchmark_parser() -> Parser:
     p.add_argument("--device", default="auto")
     p.add_argument("--out", required=True, help="output folder (cache, pairs.jsonl, results.*)")
     p.add_argument("--max-pairs", type=positive_int, default=None, help="only the first N pairs (smoke runs)")
+    p.add_argument("--every", type=positive_int, default=1, metavar="N",
+                   help="every Nth pair of each scene (gt.log order, the first included), before --max-pairs: "
+                        "a subset that keeps every scene (default 1: all)")
     p.add_argument("--benchmark-root", default=None,
                    help="folder holding <split>/<scene>/gt.log, gt.info (default: --data-root), e.g. "
                         "GeoTransformer's metadata/benchmarks or Predator's configs/benchmarks")
@@ -285,6 +288,7 @@ def benchmark_main(argv=None):
         cfg = _run(p.prog, load_config, a.config, rgm=split_method(a.method)[0] == "rgm") if a.config else None
         request = BenchmarkRequest(a.split, root, a.out, method=a.method, checkpoint=a.checkpoint, tau=a.tau,
                                    num_corr=a.num_corr, device=a.device, cfg=cfg, max_pairs=a.max_pairs,
+                                   every=a.every,
                                    progress=not (a.no_progress or a.quiet), replace_stale=a.replace_stale_cache,
                                    export_corr=a.export_corr, benchmark_root=a.benchmark_root,
                                    fragments_root=a.fragments_root, num_workers=a.num_workers, rotate=a.rotate,

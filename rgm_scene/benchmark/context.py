@@ -13,7 +13,7 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 
 from rgm_scene.config import Config
-from rgm_scene.data.threedmatch import PairRecord, fragment_path, load_benchmark, load_fragment
+from rgm_scene.data.threedmatch import PairRecord, every_nth, fragment_path, load_benchmark, load_fragment
 from rgm_scene.fragment_cache import DEFAULT_MB
 from rgm_scene.geometry import apply_transform
 from rgm_scene.protocol import SPLITS, method_estimator, split_method
@@ -83,8 +83,9 @@ def results_dir(out_dir, method: str) -> Path:
     return Path(out_dir) if paper else Path(out_dir) / method
 
 
-def benchmark_records(split: str, benchmark_root) -> List[PairRecord]:
-    """The pairs of ``<benchmark_root>/<split>/<scene>/gt.log, gt.info``."""
+def benchmark_records(split: str, benchmark_root, every: int = 1) -> List[PairRecord]:
+    """The pairs of ``<benchmark_root>/<split>/<scene>/gt.log, gt.info``; with ``every`` N, every Nth
+    pair of each scene (:func:`every_nth`)."""
     if split not in SPLITS:
         raise ValueError(f"unknown split '{split}' (choose from {', '.join(SPLITS)})")
     root = Path(benchmark_root)
@@ -93,7 +94,7 @@ def benchmark_records(split: str, benchmark_root) -> List[PairRecord]:
     if not (root / split).is_dir():
         raise FileNotFoundError(f"split folder not found: {root / split} (expected "
                                 f"<benchmark-root>/{split}/<scene>/gt.log)")
-    return load_benchmark(root, split)
+    return every_nth(load_benchmark(root, split), every)
 
 
 def pair_seed(rec: PairRecord) -> int:

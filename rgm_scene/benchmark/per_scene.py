@@ -69,12 +69,12 @@ def run_per_scene_checkpoints(request: BenchmarkRequest, checkpoints: Sequence[P
     """``request`` (an RGM method, its ``checkpoint`` ignored) run once per checkpoint of
     ``checkpoints`` on the scenes assigned to it (:func:`assign_checkpoints`), into
     ``<out>/per_checkpoint/<k>_<stem>/``; ``<out>`` gets the merged results.{json,csv,md} and
-    est_traj/ over every pair. ``max_pairs`` applies to each checkpoint's scenes. Returns the merged
+    est_traj/ over every pair. ``every`` and ``max_pairs`` apply to each checkpoint's scenes. Returns the merged
     results.json content."""
     req = dataclasses.replace(request, checkpoint=checkpoints[0]).validate()
     if not req.rgm:
         raise ValueError(f"--checkpoint-per-scene scores a network: method '{req.method}' has none")
-    records = benchmark_records(req.split, req.benchmark_dir)
+    records = benchmark_records(req.split, req.benchmark_dir, req.every)
     chosen = assign_checkpoints([Path(c) for c in checkpoints], [r.scene for r in records])
     out = Path(req.out_dir)
     with output_lock(out):
@@ -101,7 +101,7 @@ def _merge(req: BenchmarkRequest, records, chosen: Dict[str, Path], subs) -> dic
     used = [r for r in records if r.scene in chosen]
     if req.max_pairs is not None:
         kept = {(r.scene, r.i, r.j) for _, sub, _res in subs
-                for r in benchmark_records(req.split, sub.benchmark_dir)[:req.max_pairs]}
+                for r in benchmark_records(req.split, sub.benchmark_dir, req.every)[:req.max_pairs]}
         used = [r for r in used if (r.scene, r.i, r.j) in kept]
     per_setting = {}
     for k in first["per_num_corr"]:
@@ -118,6 +118,7 @@ def _merge(req: BenchmarkRequest, records, chosen: Dict[str, Path], subs) -> dic
         "per_checkpoint_runs": [str(sub.out_dir) for _, sub, _ in subs],
         "benchmark_root": str(req.benchmark_dir),
         "n_pairs_all": len(used),
+        "every": req.every,
         "per_num_corr": {k: summarise(v) for k, v in per_setting.items()},
         "timing_s_per_pair": pair_timing(method, per_setting),
         "identity": {"per_checkpoint": [res["identity"] for _, _, res in subs]},

@@ -34,6 +34,7 @@ from rgm_scene.benchmark.context import BenchmarkRun, BenchmarkStats, benchmark_
 from rgm_scene.benchmark.rows import fpfh_rows, rgm_rows
 from rgm_scene.config import (ESTIMATORS, Config, check_rotation_args, check_tau, check_voxel_tie, with_matching,
                               with_rotation_search)
+from rgm_scene.data.threedmatch import every_nth
 from rgm_scene.fragment_cache import DEFAULT_MB, FragmentCache
 from rgm_scene.outputs import output_lock
 from rgm_scene.protocol import method_estimator, method_label, split_method
@@ -208,6 +209,7 @@ class BenchmarkRequest:
     (rgm, fpfh, rgm+icp, rgm-sc2, ...); an RGM method needs ``checkpoint``. ``tau`` and ``num_corr``:
     stage 2's Soft2Hard threshold and top-k counts (None: the effective config's). ``cfg``: a config
     whose matching and data sections override the checkpoint's (with_settings_of).
+    ``every``: every Nth pair of each scene (gt.log order, the first included; 1: all), before
     ``max_pairs``: only the first N pairs. Progress goes to ``log`` (default: this package's logger,
     INFO), with bars when ``progress``. ``replace_stale``: a cache from another checkpoint or network
     setting is removed, not an error. ``export_corr``: each row's correspondences are written too.
@@ -240,6 +242,7 @@ class BenchmarkRequest:
     device: str = "auto"
     cfg: Optional[Config] = None
     max_pairs: Optional[int] = None
+    every: int = 1
     progress: bool = True
     log: Callable[[str], None] = _log.info
     replace_stale: bool = False
@@ -297,6 +300,7 @@ class BenchmarkRequest:
                                         or num_workers < 0):
             raise ValueError(f"num_workers must be an integer >= 0, got {num_workers!r}")
         FragmentCache(self.fragment_cache_mb)   # ValueError naming a bad size
+        every_nth([], self.every)   # ValueError naming a bad step
         if self.data_root is None and (self.benchmark_root is None or self.fragments_root is None):
             raise ValueError("data_root is needed unless both benchmark_root and fragments_root are given")
         return self
@@ -308,7 +312,7 @@ def run_benchmark(request: BenchmarkRequest) -> Optional[dict]:
     the inference). Nothing is printed: the caller shows the table
     (``rgm_scene.report.format_table(results)``). An RGM method's checkpoint file is read once."""
     req = request.validate()
-    records = benchmark_records(req.split, req.benchmark_dir)[:req.max_pairs]
+    records = benchmark_records(req.split, req.benchmark_dir, req.every)[:req.max_pairs]
     motions = target_motions(req.rotate, req.fragments_dir, records, req.rotate_about)
     records = rotated_records(records, motions)
     checkpoint, seen = None, []
@@ -378,6 +382,7 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
     if rank != 0:
         return None
     results = _results(req.split, method, tau, req.checkpoint, run, per_setting)
+    results["every"] = req.every
     results["rotate"] = req.rotate
     results["rotate_about"] = None if req.rotate is None else req.rotate_about
     results["scored_on_trained_scenes"] = list(seen_scenes)

@@ -15,7 +15,7 @@ import pickle
 import re
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import torch.utils.data
@@ -62,6 +62,20 @@ def list_scenes(root, split: str) -> List[str]:
     if not scenes:
         raise ValueError(f"no <scene>/gt.log found under {base}")
     return scenes
+
+
+def every_nth(records: List[PairRecord], every: int) -> List[PairRecord]:
+    """Every ``every``-th record of each scene, in their order, each scene's first included (1: all):
+    a subset that keeps every scene, where ``max_pairs`` would keep the first scenes only."""
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"every must be a positive integer, got {every!r}")
+    rank: Dict[str, int] = {}
+    kept = []
+    for r in records:
+        k = rank[r.scene] = rank.get(r.scene, -1) + 1
+        if k % every == 0:
+            kept.append(r)
+    return kept
 
 
 def load_benchmark(root, split: str) -> List[PairRecord]:

@@ -55,6 +55,31 @@ def test_official_pair_counts(benchmarks, split, col, total, nonconsec):
     assert list(dict.fromkeys(r.scene for r in recs)) == list(OFFICIAL)
 
 
+def test_every_nth_keeps_each_scenes_first_and_every_nth_pair():
+    eye = np.eye(4)
+    recs = [tm.PairRecord("a", i, j, eye) for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3))]
+    recs += [tm.PairRecord("b", i, j, eye) for i, j in ((0, 5), (2, 4))]
+    kept = [(r.scene, r.i, r.j) for r in tm.every_nth(recs, 2)]
+    assert kept == [("a", 0, 1), ("a", 0, 3), ("a", 1, 3), ("b", 0, 5)]
+    assert tm.every_nth(recs, 1) == recs and len(tm.every_nth(recs, 99)) == 2
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="every must be a positive integer"):
+            tm.every_nth(recs, bad)
+
+
+@pytest.mark.parametrize("split,col", [("3DMatch", 1), ("3DLoMatch", 2)])
+def test_every_ninth_official_pair_keeps_every_scene(benchmarks, split, col):
+    kept = tm.every_nth(benchmarks[split], 9)
+    per_scene = {}
+    for r in kept:
+        per_scene[r.scene] = per_scene.get(r.scene, 0) + 1
+    assert per_scene == {s: -(-v[col] // 9) for s, v in OFFICIAL.items()}   # ceil: each scene's first kept
+    first = {}
+    for r in benchmarks[split]:
+        first.setdefault(r.scene, r)
+    assert all(first[s] in kept for s in OFFICIAL)
+
+
 @pytest.mark.parametrize("split", ["3DMatch", "3DLoMatch"])
 def test_gt_log_and_both_pkl_lists_agree(shared_3dmatch, benchmarks, split):
     recs = benchmarks[split]

@@ -62,6 +62,37 @@ def test_merged_run_equals_one_model_scoring_every_pair(two_folds, tmp_path):
     assert [s["scored_on_trained_scenes"] for s in subs] == [[], []]
 
 
+def test_every_subsets_each_scene_in_the_merged_and_the_plain_run(two_folds, tmp_path):
+    # scene-a's 3 pairs keep (0, 2) and (1, 3), scene-b's 2 keep (0, 2): every scene stays in the subset
+    ckpt, root, fold_a, fold_b = two_folds
+    want = [("scene-a", 0, 2), ("scene-a", 1, 3), ("scene-b", 0, 2)]
+    merged = run_per_scene_checkpoints(BenchmarkRequest("3DMatch", root, tmp_path / "per_scene", num_corr=[50],
+                                                        device="cpu", progress=False, every=2), [fold_a, fold_b])
+    rc = benchmark_main(["--split", "3DMatch", "--data-root", str(root), "--checkpoint", str(ckpt), "--every", "2",
+                         "--out", str(tmp_path / "plain"), "--num-corr", "50", "--device", "cpu", "--no-progress"])
+    plain = json.loads((tmp_path / "plain" / "results.json").read_text())
+    assert rc is None and merged["every"] == plain["every"] == 2
+    assert merged["n_pairs_all"] == plain["n_pairs_all"] == 3
+    # the merged folder has no pairs.jsonl of its own: its rows are the per-checkpoint runs'
+    for runs in ([Path(d) for d in merged["per_checkpoint_runs"]], [tmp_path / "plain"]):
+        rows = [json.loads(line) for d in runs for line in (d / "pairs.jsonl").read_text().splitlines()]
+        assert sorted((r["scene"], r["i"], r["j"]) for r in rows) == want
+    logged = (tmp_path / "per_scene" / "est_traj" / "3DMatch" / "50" / "scene-a" / "est.log").read_text()
+    assert [line.split()[:2] for line in logged.splitlines()[::5]] == [["0", "2"], ["1", "3"]]
+    m, p = merged["per_num_corr"]["50"], plain["per_num_corr"]["50"]
+    assert all(m[key] == p[key] for key in ("RR", "FMR", "IR", "per_scene", "n_pairs"))
+
+
+def test_every_below_one_is_refused_before_any_work(two_folds, tmp_path, capsys):
+    ckpt, root, _, _ = two_folds
+    with pytest.raises(ValueError, match="every must be a positive integer, got 0"):
+        run_benchmark(BenchmarkRequest("3DMatch", root, tmp_path / "o", checkpoint=ckpt, device="cpu", every=0))
+    with pytest.raises(SystemExit) as exc:
+        benchmark_main(["--split", "3DMatch", "--data-root", str(root), "--out", str(tmp_path / "o"), "--every", "0"])
+    assert exc.value.code == 2 and "--every" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_refusals_name_the_problem(two_folds, tmp_path):
     ckpt, root, fold_a, fold_b = two_folds
     both = _fold_checkpoint(ckpt, tmp_path / "both.pt", ["scene-a", "scene-b"])

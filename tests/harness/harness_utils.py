@@ -74,6 +74,16 @@ def _information(x):
     return np.einsum("kai,kaj->ij", J, J)
 
 
+def fold_checkpoint(src, dst, scenes):
+    """A copy of checkpoint ``src`` at ``dst`` recording ``scenes`` as its training scenes."""
+    from rgm_scene.checkpoint import load_checkpoint, save_checkpoint
+
+    ck = load_checkpoint(src)
+    ck["trained_scenes"] = list(scenes)
+    save_checkpoint(dst, ck)
+    return dst
+
+
 def make_3dmatch_root(root, scene="scene-a", n_fragments=4, pairs=((0, 2), (0, 3), (1, 3)), splits=("3DMatch",),
                       seed=1):
     """A hand-made 3DMatch-layout root (<root>/<split>/<scene>/gt.log, gt.info, gt_overlap.log with

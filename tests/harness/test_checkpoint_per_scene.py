@@ -4,32 +4,12 @@ from pathlib import Path
 
 import pytest
 
-from harness_utils import make_3dmatch_root
+from harness_utils import fold_checkpoint, make_3dmatch_root
 from rgm_scene.benchmark import BenchmarkRequest, assign_checkpoints, run_benchmark, run_per_scene_checkpoints
-from rgm_scene.checkpoint import load_checkpoint, save_checkpoint
+from rgm_scene.checkpoint import load_checkpoint
 from rgm_scene.cli import benchmark_main
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _fold_checkpoint(src, dst, scenes):
-    ck = load_checkpoint(src)
-    ck["trained_scenes"] = list(scenes)
-    save_checkpoint(dst, ck)
-    return dst
-
-
-@pytest.fixture(scope="module")
-def two_folds(tiny_setup, tmp_path_factory):
-    """A two-scene root and two checkpoints with the same weights, each recording the other scene."""
-    _, ckpt, _ = tiny_setup
-    tmp = tmp_path_factory.mktemp("folds")
-    root = tmp / "bench"
-    make_3dmatch_root(root, scene="scene-a", seed=1)
-    make_3dmatch_root(root, scene="scene-b", seed=2, pairs=((0, 2), (1, 3)))
-    fold_a = _fold_checkpoint(ckpt, tmp / "fold_a.pt", ["scene-b"])   # scored on scene-a
-    fold_b = _fold_checkpoint(ckpt, tmp / "fold_b.pt", ["scene-a"])
-    return ckpt, root, fold_a, fold_b
 
 
 def test_each_scene_goes_to_the_checkpoint_that_never_saw_it(two_folds):
@@ -95,14 +75,14 @@ def test_every_below_one_is_refused_before_any_work(two_folds, tmp_path, capsys)
 
 def test_refusals_name_the_problem(two_folds, tmp_path):
     ckpt, root, fold_a, fold_b = two_folds
-    both = _fold_checkpoint(ckpt, tmp_path / "both.pt", ["scene-a", "scene-b"])
-    none_seen = _fold_checkpoint(ckpt, tmp_path / "other.pt", ["scene-z"])
+    both = fold_checkpoint(ckpt, tmp_path / "both.pt", ["scene-a", "scene-b"])
+    none_seen = fold_checkpoint(ckpt, tmp_path / "other.pt", ["scene-z"])
     with pytest.raises(ValueError, match="scene-a was in the training of every checkpoint"):
         assign_checkpoints([fold_b, both], ["scene-a"])
     with pytest.raises(ValueError, match="scene-a is held out by 2 checkpoints"):
         assign_checkpoints([fold_a, none_seen], ["scene-a"])
     with pytest.raises(ValueError, match="records no training scenes"):
-        assign_checkpoints([fold_a, _fold_checkpoint(ckpt, tmp_path / "unrecorded.pt", [])], ["scene-a"])
+        assign_checkpoints([fold_a, fold_checkpoint(ckpt, tmp_path / "unrecorded.pt", [])], ["scene-a"])
     with pytest.raises(ValueError, match="two or more different checkpoints"):
         assign_checkpoints([fold_a, fold_a], ["scene-a"])
     out = tmp_path / "out"

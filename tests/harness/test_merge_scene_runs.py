@@ -1,0 +1,96 @@
+"""benchmarks.merge_scene_runs: a split's summary from one-scene runs equals one run over every scene."""
+import json
+
+import pytest
+
+from benchmarks.merge_scene_runs import main as merge_main
+from rgm_scene.benchmark import BenchmarkRequest, run_benchmark, run_per_scene_checkpoints
+from rgm_scene.benchmark.merge import merge_scene_runs
+
+COMPARED = ("RR", "RR_pair_averaged", "FMR", "IR", "IR_pair_averaged", "per_scene", "RR_ci", "n_pairs", "n_pairs_all")
+
+
+def _one_scene_root(root, scene, dst):
+    (dst / "3DMatch").mkdir(parents=True)
+    (dst / "3DMatch" / scene).symlink_to(root / "3DMatch" / scene, target_is_directory=True)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def runs(two_folds, tmp_path_factory):
+    """One --checkpoint-per-scene run per scene, and the plain run of both scenes (same weights)."""
+    ckpt, root, fold_a, fold_b = two_folds
+    tmp = tmp_path_factory.mktemp("merge")
+    scene_runs = {}
+    for scene in ("scene-a", "scene-b"):
+        lists = _one_scene_root(root, scene, tmp / "lists" / scene)
+        req = BenchmarkRequest("3DMatch", lists, tmp / scene, num_corr=[50, 100], device="cpu", progress=False,
+                               fragments_root=root)
+        run_per_scene_checkpoints(req, [fold_a, fold_b])
+        scene_runs[scene] = tmp / scene
+    plain = run_benchmark(BenchmarkRequest("3DMatch", root, tmp / "plain", checkpoint=ckpt, num_corr=[50, 100],
+                                           device="cpu", progress=False))
+    return root, scene_runs, plain, tmp
+
+
+def test_merged_scene_runs_equal_one_run_of_every_scene(runs):
+    root, scene_runs, plain, tmp = runs
+    merged = merge_scene_runs("3DMatch", root, [scene_runs["scene-b"], scene_runs["scene-a"]])
+    assert merged["n_pairs_all"] == plain["n_pairs_all"] == 5
+    assert merged["scenes_missing"] == []
+    assert list(merged["checkpoint_per_scene"]) == ["scene-a", "scene-b"]   # the lists' order
+    assert merged["checkpoint_per_scene"]["scene-b"].endswith("fold_b.pt")
+    for k in ("50", "100"):
+        for key in COMPARED:
+            assert merged["per_num_corr"][k][key] == plain["per_num_corr"][k][key], (k, key)
+    # a plain run's folder merges as well, alone: the same summary as its own
+    alone = merge_scene_runs("3DMatch", root, [tmp / "plain"])
+    assert alone["per_num_corr"]["50"]["per_scene"] == plain["per_num_corr"]["50"]["per_scene"]
+
+
+def test_missing_scene_is_refused_unless_partial_and_then_named(runs):
+    root, scene_runs, plain, _ = runs
+    with pytest.raises(ValueError, match="1 of 2 scenes of 3DMatch are in no run: scene-b"):
+        merge_scene_runs("3DMatch", root, [scene_runs["scene-a"]])
+    part = merge_scene_runs("3DMatch", root, [scene_runs["scene-a"]], allow_partial=True)
+    assert part["scenes_missing"] == ["scene-b"]
+    assert part["n_pairs_all"] == 3
+    assert part["per_num_corr"]["50"]["per_scene"]["scene-a"] == plain["per_num_corr"]["50"]["per_scene"]["scene-a"]
+
+
+def test_overlapping_differing_and_incomplete_runs_are_refused(runs, two_folds):
+    root, scene_runs, _, tmp = runs
+    _, _, fold_a, fold_b = two_folds
+    with pytest.raises(ValueError, match="scene scene-a is in two runs"):
+        merge_scene_runs("3DMatch", root, [scene_runs["scene-a"], tmp / "plain"])
+    lists = tmp / "lists" / "scene-b"
+    other = BenchmarkRequest("3DMatch", lists, tmp / "b_rotated", num_corr=[50, 100], device="cpu", progress=False,
+                             fragments_root=root, rotate=3)
+    run_per_scene_checkpoints(other, [fold_a, fold_b])
+    with pytest.raises(ValueError, match="differs from .* in rotate"):
+        merge_scene_runs("3DMatch", root, [scene_runs["scene-a"], tmp / "b_rotated"])
+    short = BenchmarkRequest("3DMatch", lists, tmp / "b_short", num_corr=[50, 100], device="cpu", progress=False,
+                             fragments_root=root, max_pairs=1)
+    run_per_scene_checkpoints(short, [fold_a, fold_b])
+    with pytest.raises(ValueError, match="1 official pairs have no row at num_corr 50 .*scene-b"):
+        merge_scene_runs("3DMatch", root, [scene_runs["scene-a"], tmp / "b_short"])
+    with pytest.raises(ValueError, match="is a run of 3DMatch, not 3DLoMatch"):
+        merge_scene_runs("3DLoMatch", root, [scene_runs["scene-a"]])
+    with pytest.raises(FileNotFoundError, match="results.json not found"):
+        merge_scene_runs("3DMatch", root, [tmp / "lists"])
+
+
+def test_cli_prints_the_tables_and_writes_only_a_new_folder(runs, capsys):
+    root, scene_runs, plain, tmp = runs
+    args = ["--split", "3DMatch", "--benchmark-root", str(root), "--runs", str(scene_runs["scene-a"]),
+            str(scene_runs["scene-b"])]
+    assert merge_main(args + ["--out", str(tmp / "merged")]) == 0
+    printed = capsys.readouterr().out
+    assert "RGM on 3DMatch" in printed and "scene-b" in printed and "PARTIAL" not in printed
+    written = json.loads((tmp / "merged" / "results.json").read_text())
+    assert written["per_num_corr"]["100"]["RR"] == plain["per_num_corr"]["100"]["RR"]
+    with pytest.raises(SystemExit):
+        merge_main(args + ["--out", str(tmp / "merged")])
+    assert "exists and is not empty" in capsys.readouterr().err
+    assert merge_main(args[:-1] + []) == 1
+    assert "scene-b" in capsys.readouterr().err

@@ -1,5 +1,9 @@
 """benchmarks.merge_scene_runs: a split's summary from one-scene runs equals one run over every scene."""
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -7,6 +11,7 @@ from benchmarks.merge_scene_runs import main as merge_main
 from rgm_scene.benchmark import BenchmarkRequest, run_benchmark, run_per_scene_checkpoints
 from rgm_scene.benchmark.merge import merge_scene_runs
 
+REPO = Path(__file__).resolve().parents[2]
 COMPARED = ("RR", "RR_pair_averaged", "FMR", "IR", "IR_pair_averaged", "per_scene", "RR_ci", "n_pairs", "n_pairs_all")
 
 
@@ -94,3 +99,27 @@ def test_cli_prints_the_tables_and_writes_only_a_new_folder(runs, capsys):
     assert "exists and is not empty" in capsys.readouterr().err
     assert merge_main(args[:-1] + []) == 1
     assert "scene-b" in capsys.readouterr().err
+
+
+def test_scene_by_scene_script_keeps_each_scene_and_skips_kept_ones(runs, two_folds, tmp_path):
+    root, _, plain, _ = runs
+    _, _, fold_a, fold_b = two_folds
+    script = REPO / "scripts" / "scene_by_scene.sh"
+    env = dict(os.environ, RGM_BENCHMARK=str(Path(sys.executable).parent / "rgm-benchmark"))
+    cmd = [str(script), "3DMatch", str(root), str(tmp_path / "records"), str(tmp_path / "work"),
+           "--fragments-root", str(root), "--checkpoint-per-scene", str(fold_a), str(fold_b),
+           "--num-corr", "50", "100", "--device", "cpu", "--no-progress"]
+    first = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr
+    kept = sorted(p.name for p in (tmp_path / "records").iterdir())
+    assert kept == ["scene-a", "scene-b"]
+    assert (tmp_path / "records" / "scene-b" / "est_traj" / "3DMatch" / "50" / "scene-b" / "est.log").is_file()
+    merged = merge_scene_runs("3DMatch", root, [tmp_path / "records" / s for s in kept])
+    for k in ("50", "100"):
+        for key in COMPARED:
+            assert merged["per_num_corr"][k][key] == plain["per_num_corr"][k][key], (k, key)
+    again = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert again.stdout.count("skipped") == 2 and "->" not in again.stdout
+    bad = subprocess.run([str(script), "3DMatch", str(tmp_path)], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "usage" in bad.stderr

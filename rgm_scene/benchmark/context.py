@@ -147,6 +147,20 @@ def read_rows(path: Path) -> Dict[RowKey, PairRow]:
     return rows
 
 
+def rows_at(records: List[PairRecord], rows: Dict[RowKey, PairRow], method: str, tau: Optional[float],
+            num_corr, source: Optional[Dict[str, object]] = None) -> List[PairRow]:
+    """Each record's row at one ``num_corr`` setting, in record order. ValueError naming how many
+    records have no row and the first of them (with ``source[scene]``, where its rows came from)."""
+    keys = [RowKey(r.scene, r.i, r.j, method, tau, str(num_corr)) for r in records]
+    absent = [key for key in keys if key not in rows]
+    if absent:
+        a = absent[0]
+        where = f" in {source[a.scene]}" if source and a.scene in source else ""
+        raise ValueError(f"{len(absent)} official pairs have no row at num_corr {num_corr} "
+                         f"(first: {a.scene} {a.i}-{a.j}{where})")
+    return [rows[key] for key in keys]
+
+
 def progress_bar(items, desc: str, run: BenchmarkRun):
     from tqdm import tqdm
     return tqdm(items, desc=desc, disable=not run.progress, leave=False)

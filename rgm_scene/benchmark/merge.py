@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 from typing import Dict, List, Sequence
 
-from rgm_scene.benchmark.context import benchmark_records, read_rows
+from rgm_scene.benchmark.context import benchmark_records, read_rows, rows_at
 from rgm_scene.benchmark.run import pair_timing
 from rgm_scene.report import RowKey, summarise
 
@@ -77,9 +77,7 @@ def merge_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_parti
             raise ValueError(f"{d} differs from {loaded[0][0]} in {', '.join(diff)}")
     first = loaded[0][1]
     records = benchmark_records(split, benchmark_root, first.get("every") or 1)
-    by_scene: Dict[str, list] = {}
-    for r in records:
-        by_scene.setdefault(r.scene, []).append(r)
+    scenes_of_split = list(dict.fromkeys(r.scene for r in records))
     method, tau = first["method"], first["tau"]
     owner: Dict[str, Path] = {}
     checkpoints: Dict[str, List[str]] = {}
@@ -90,7 +88,7 @@ def merge_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_parti
             run_rows.update(read_rows(p))
         scenes = list(dict.fromkeys(k.scene for k in run_rows))
         for s in scenes:
-            if s not in by_scene:
+            if s not in scenes_of_split:
                 raise ValueError(f"{d} scored scene {s}, which is not in {benchmark_root}/{split}")
             if s in owner:
                 raise ValueError(f"scene {s} is in two runs: {owner[s]} and {d}")
@@ -104,28 +102,24 @@ def merge_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_parti
         name = Path(path).name if path else None
         if digests.setdefault(name, sha) != sha:
             raise ValueError(f"checkpoint {name} differs between runs (sha256 {digests[name][:12]} and {sha[:12]})")
-    missing = [s for s in by_scene if s not in owner]
+    missing = [s for s in scenes_of_split if s not in owner]
     if missing and not allow_partial:
-        raise ValueError(f"{len(missing)} of {len(by_scene)} scenes of {split} are in no run: {', '.join(missing)}")
+        raise ValueError(f"{len(missing)} of {len(scenes_of_split)} scenes of {split} are in no run: {', '.join(missing)}")
     used = [r for r in records if r.scene in owner]
+    official = {(r.scene, r.i, r.j) for r in used}
     per_setting = {}
     for k in want["num_corr"]:
-        keys = [RowKey(r.scene, r.i, r.j, method, tau, str(k)) for r in used]
-        absent = [key for key in keys if key not in rows]
-        if absent:
-            raise ValueError(f"{len(absent)} official pairs have no row at num_corr {k} "
-                             f"(first: {absent[0].scene} {absent[0].i}-{absent[0].j} in {owner[absent[0].scene]})")
-        extra = {key for key in rows if key[3:] == (method, tau, str(k))} - set(keys)
+        per_setting[k] = rows_at(used, rows, method, tau, k, source=owner)
+        extra = [key for key in rows if key[3:] == (method, tau, str(k)) and key[:3] not in official]
         if extra:
             e = sorted(extra)[0]
             raise ValueError(f"{len(extra)} rows at num_corr {k} are not official pairs of {split} "
                              f"(first: {e.scene} {e.i}-{e.j})")
-        per_setting[k] = [rows[key] for key in keys]
     merged = {k: first.get(k) for k in SAME_FIELDS}
     merged.update({
         "benchmark_root": str(benchmark_root),
-        "merged_runs": {s: str(owner[s]) for s in by_scene if s in owner},
-        "checkpoint_per_scene": {s: checkpoints[s][0] for s in by_scene if s in owner},
+        "merged_runs": {s: str(owner[s]) for s in scenes_of_split if s in owner},
+        "checkpoint_per_scene": {s: checkpoints[s][0] for s in scenes_of_split if s in owner},
         "checkpoint_sha256": {Path(p).name: sha for p, sha in checkpoints.values()},
         "scenes_missing": missing,
         "n_pairs_all": len(used),

@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from typing import Dict, List, Sequence
 
-from rgm_scene.benchmark.context import benchmark_records, read_rows, results_dir
+from rgm_scene.benchmark.context import benchmark_records, read_rows, results_dir, rows_at
 from rgm_scene.benchmark.run import BenchmarkRequest, pair_timing, run_benchmark
 from rgm_scene.outputs import output_lock
 from rgm_scene.report import RowKey, summarise, write_est_logs, write_outputs
@@ -103,13 +103,7 @@ def _merge(req: BenchmarkRequest, records, chosen: Dict[str, Path], subs) -> dic
         kept = {(r.scene, r.i, r.j) for _, sub, _res in subs
                 for r in benchmark_records(req.split, sub.benchmark_dir, req.every)[:req.max_pairs]}
         used = [r for r in used if (r.scene, r.i, r.j) in kept]
-    per_setting = {}
-    for k in first["per_num_corr"]:
-        missing = [r for r in used if RowKey(r.scene, r.i, r.j, method, tau, str(k)) not in rows]
-        if missing:
-            raise RuntimeError(f"{len(missing)} pair rows missing after the per-checkpoint runs "
-                               f"(first: {missing[0].scene} {missing[0].i}-{missing[0].j} at {k})")
-        per_setting[k] = [rows[RowKey(r.scene, r.i, r.j, method, tau, str(k))] for r in used]
+    per_setting = {k: rows_at(used, rows, method, tau, k) for k in first["per_num_corr"]}
     merged = dict(first)
     merged.update({
         "checkpoint": None,

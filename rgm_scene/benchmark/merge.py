@@ -104,7 +104,8 @@ def merge_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_parti
             raise ValueError(f"checkpoint {name} differs between runs (sha256 {digests[name][:12]} and {sha[:12]})")
     missing = [s for s in scenes_of_split if s not in owner]
     if missing and not allow_partial:
-        raise ValueError(f"{len(missing)} of {len(scenes_of_split)} scenes of {split} are in no run: {', '.join(missing)}")
+        raise ValueError(f"{len(missing)} of {len(scenes_of_split)} scenes of {split} are in no run: "
+                         f"{', '.join(missing)}")
     used = [r for r in records if r.scene in owner]
     official = {(r.scene, r.i, r.j) for r in used}
     per_setting = {}

@@ -9,6 +9,14 @@ the median error. The hypotheses turn with either cloud, so the figure holds for
 
     python -m benchmarks.frame_accuracy --benchmark-root out/val_bench --fragments-root data/synthmatch \\
         --split Synth3DLoMatch --normal-radius 0.25 --angle 10
+
+``--runs`` (record folders of a run with the rotation search, as ``merge_scene_runs`` takes them)
+says where its failures come from. The search's starts are the 24 hypotheses and the pair as given
+(the identity of the turned problem). The runs' counted pairs are split by whether a start lies
+within ``--near`` degrees of the truth, with RR in each part; a failure with such a start is "a
+wrong turn kept" when its estimate (turned back by the run's ``--rotate`` motion) lies within
+``--near`` degrees of another start, one ``--near`` or more from the truth, and "lost at the right
+turn" otherwise. Only the runs' scenes are read; each of their official pairs must have a row.
 """
 from __future__ import annotations
 
@@ -18,16 +26,18 @@ from pathlib import Path
 
 import numpy as np
 
+from rgm_scene.benchmark.merge import load_scene_runs
 from rgm_scene.data.threedmatch import fragment_path, load_benchmark, load_fragment
 from rgm_scene.geometry import rotation_error_deg, voxelize
 from rgm_scene.manhattan import cloud_frame, frame_turns
+from rgm_scene.rotation import target_motions
 
 THRESHOLDS_DEG = (2, 5, 10, 20)
 
 
-def best_errors(records, fragments_root, voxel: float, radius: float, angle: float) -> np.ndarray:
-    """(P,) degrees from each record's gt rotation to the nearest of its 24 frame hypotheses
-    (src = fragment j, tgt = fragment i; each fragment's frame estimated once)."""
+def pair_turns(records, fragments_root, voxel: float, radius: float, angle: float) -> list:
+    """Each record's 24 frame hypotheses (24, 3, 3), turns of src = fragment j onto tgt = fragment i
+    (each fragment's frame estimated once, on the cloud voxelised at ``voxel`` metres)."""
     frames = {}
 
     def frame(scene, k):
@@ -35,8 +45,61 @@ def best_errors(records, fragments_root, voxel: float, radius: float, angle: flo
             pts = voxelize(load_fragment(fragment_path(fragments_root, scene, k)), voxel)
             frames[(scene, k)] = cloud_frame(pts, radius, angle).R
         return frames[(scene, k)]
-    return np.array([min(rotation_error_deg(H, r.transform[:3, :3])
-                         for H in frame_turns(frame(r.scene, r.j), frame(r.scene, r.i))) for r in records])
+    return [frame_turns(frame(r.scene, r.j), frame(r.scene, r.i)) for r in records]
+
+
+def hypothesis_errors(turns: list, rotations) -> np.ndarray:
+    """(P, S) degrees from each pair's rotation (3, 3) to each of its S candidates (S, 3, 3); a
+    row of NaN for a NaN rotation (a pair with no estimate)."""
+    return np.array([[rotation_error_deg(H, R) if np.isfinite(R).all() else np.nan for H in hs]
+                     for hs, R in zip(turns, rotations)])
+
+
+def best_errors(records, fragments_root, voxel: float, radius: float, angle: float) -> np.ndarray:
+    """(P,) degrees from each record's gt rotation to the nearest of its 24 frame hypotheses."""
+    turns = pair_turns(records, fragments_root, voxel, radius, angle)
+    return hypothesis_errors(turns, [r.transform[:3, :3] for r in records]).min(axis=1)
+
+
+def failure_split(truth_err: np.ndarray, est_err: np.ndarray, rows, near: float) -> dict:
+    """The counted pairs of ``rows`` (a PairRow per pair) by whether a start lies within ``near``
+    degrees of the truth (truth_err (P, S) degrees from each pair's S starts): pairs and RR % in
+    each part; the failures among those with one, "wrong_turn" where the estimate lies within
+    ``near`` of a start that is ``near`` or more from the truth (est_err (P, S) degrees, NaN rows
+    where a pair has no estimate), "right_turn" otherwise."""
+    counted = np.array([r.rr == "counted" for r in rows])
+    success = np.array([bool(r.success) for r in rows])
+    good = truth_err.min(axis=1) < near
+    with np.errstate(invalid="ignore"):
+        wrong = ((est_err < near) & (truth_err >= near)).any(axis=1)
+
+    def part(mask):
+        n = int((mask & counted).sum())
+        return {"pairs": n, "rr": 100.0 * (success & mask & counted).sum() / n if n else float("nan")}
+    lost = counted & good & ~success
+    return {"near": part(good), "far": part(~good), "wrong_turn": int((lost & wrong).sum()),
+            "right_turn": int((lost & ~wrong).sum())}
+
+
+def search_starts(turns: list, records, motions: dict) -> list:
+    """Each pair's starts of the search in the unturned problem (25, 3, 3): its 24 frame
+    hypotheses, then the pair as the run gave it (M^T for the run's motion M, the identity without)."""
+    return [np.concatenate([hs, motions.get((r.scene, r.i, r.j), np.eye(4))[:3, :3].T[None]])
+            for hs, r in zip(turns, records)]
+
+
+def estimate_rotations(rows, records, motions: dict) -> list:
+    """Each row's estimated rotation (3, 3) in the unturned problem (the run's motion M undone:
+    M^T R_est), NaN where the row has no estimate."""
+    out = []
+    for row, r in zip(rows, records):
+        if row.transform is None:
+            out.append(np.full((3, 3), np.nan))
+            continue
+        R = np.asarray(row.transform, np.float64).reshape(4, 4)[:3, :3]
+        M = motions.get((r.scene, r.i, r.j), np.eye(4))
+        out.append(M[:3, :3].T @ R)
+    return out
 
 
 def main(argv=None) -> int:
@@ -48,19 +111,49 @@ def main(argv=None) -> int:
     ap.add_argument("--voxel", type=float, default=0.05, help="metres (the shipped config's data.voxel_size)")
     ap.add_argument("--normal-radius", type=float, default=0.25, help="metres (matching.frame_normal_radius)")
     ap.add_argument("--angle", type=float, default=10.0, help="degrees (matching.frame_angle_deg)")
+    ap.add_argument("--runs", nargs="+", metavar="DIR",
+                    help="record folders of a search run (results.json, pairs.jsonl): split its failures (docstring)")
+    ap.add_argument("--num-corr", default=None, help="the runs' num_corr setting to read (default: their only one)")
+    ap.add_argument("--near", type=float, default=10.0, help="degrees: a hypothesis this close is the right turn")
     a = ap.parse_args(argv)
-    if a.every < 1 or not (a.voxel > 0 and a.normal_radius > 0 and 0 < a.angle < 45):
-        ap.error("--every must be >= 1, --voxel and --normal-radius > 0, --angle in (0, 45)")
+    if a.every < 1 or not (a.voxel > 0 and a.normal_radius > 0 and 0 < a.angle < 45 and 0 < a.near < 180):
+        ap.error("--every must be >= 1, --voxel and --normal-radius > 0, --angle in (0, 45), --near in (0, 180)")
+    if a.runs and a.every != 1:
+        ap.error("--runs reads every pair of the runs' scenes; leave --every at 1")
     for flag, path in (("--benchmark-root", a.benchmark_root), ("--fragments-root", a.fragments_root)):
         if not Path(path).is_dir():
             ap.error(f"{flag}: not a folder: {path}")
-    records = load_benchmark(a.benchmark_root, a.split)[::a.every]
+    runs = None
+    if a.runs:
+        try:
+            runs = load_scene_runs(a.split, a.benchmark_root, a.runs, allow_partial=True)
+        except (ValueError, FileNotFoundError) as exc:
+            ap.error(str(exc))
+        num_corr = a.num_corr or (next(iter(runs.rows)) if len(runs.rows) == 1 else None)
+        if num_corr not in runs.rows:
+            ap.error(f"--num-corr: choose one of the runs' settings {', '.join(runs.rows)}, got {a.num_corr}")
+        records = runs.records
+    else:
+        records = load_benchmark(a.benchmark_root, a.split)[::a.every]
     if not records:
         ap.error(f"no pairs in every {a.every}th pair of {a.split}")
-    err = best_errors(records, a.fragments_root, a.voxel, a.normal_radius, a.angle)
+    turns = pair_turns(records, a.fragments_root, a.voxel, a.normal_radius, a.angle)
+    truth_err = hypothesis_errors(turns, [r.transform[:3, :3] for r in records])
+    err = truth_err.min(axis=1)
     print(f"{a.split}: {len(err)} pairs, normal radius {a.normal_radius:g} m, angle {a.angle:g} deg: "
           + ", ".join(f"{100.0 * (err < t).mean():.1f} % within {t} deg" for t in THRESHOLDS_DEG)
           + f"; median {np.median(err):.2f} deg")
+    if runs is not None:
+        rows, first = runs.rows[num_corr], runs.first
+        motions = target_motions(first.get("rotate"), a.fragments_root, records, first.get("rotate_about") or "so3")
+        starts = search_starts(turns, records, motions)
+        start_err = hypothesis_errors(starts, [r.transform[:3, :3] for r in records])
+        est_err = hypothesis_errors(starts, estimate_rotations(rows, records, motions))
+        f = failure_split(start_err, est_err, rows, a.near)
+        print(f"{first['method']}, tau {first['tau']}, num_corr {num_corr}, rotate {first.get('rotate')}, counted "
+              f"pairs: a start within {a.near:g} deg: {f['near']['pairs']} pairs, RR {f['near']['rr']:.1f} %; "
+              f"none: {f['far']['pairs']} pairs, RR {f['far']['rr']:.1f} %. Failures with such a start: "
+              f"{f['wrong_turn']} kept a wrong turn, {f['right_turn']} lost at the right turn")
     return 0
 
 

@@ -10,12 +10,14 @@ one run, and that each scene's rows are exactly its official pairs.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Sequence
 
 from rgm_scene.benchmark.context import benchmark_records, read_rows, rows_at
 from rgm_scene.benchmark.run import pair_timing
-from rgm_scene.report import RowKey, summarise
+from rgm_scene.data.threedmatch import PairRecord
+from rgm_scene.report import PairRow, RowKey, summarise
 
 # results.json fields that must be equal in every merged run (the rest is timing, paths, counts)
 SAME_FIELDS = ("summary_version", "split", "method", "tau", "ransac", "refine", "estimator", "every",
@@ -50,12 +52,28 @@ def _scene_checkpoints(res: dict, scenes) -> Dict[str, List[str]]:
     return {s: [res.get("checkpoint"), (res.get("identity") or {}).get("checkpoint_sha256")] for s in scenes}
 
 
-def merge_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_partial: bool = False) -> dict:
-    """results.json content over the scenes of ``run_dirs`` (each a folder with results.json and
-    pairs.jsonl of an ``rgm-benchmark`` run of ``split``), as one run of the official lists of
-    ``<benchmark_root>/<split>`` would give it. ValueError, naming the problem, when the runs differ
-    in a setting or a checkpoint file, a scene is in two runs, a scene's rows are not exactly its
-    official pairs, or (unless ``allow_partial``) a scene of the split is in no run."""
+@dataclass
+class SceneRuns:
+    """Several runs' rows of one split, checked (:func:`load_scene_runs`). first: the first run's
+    results.json; records: the official pairs of the scenes they scored, in split order; rows:
+    {num_corr: each record's row}; owner: {scene: the run that scored it}; checkpoints: {scene:
+    [checkpoint path, sha256]}; missing: the split's scenes in no run; identity: the runs' shared
+    cache identities (without checkpoint digests)."""
+    first: dict
+    records: List[PairRecord]
+    rows: Dict[str, List[PairRow]]
+    owner: Dict[str, Path]
+    checkpoints: Dict[str, List[str]]
+    missing: List[str]
+    identity: list
+
+
+def load_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_partial: bool = False) -> SceneRuns:
+    """The rows of ``run_dirs`` (each a folder with results.json and pairs.jsonl of an
+    ``rgm-benchmark`` run of ``split``) over the official lists of ``<benchmark_root>/<split>``.
+    ValueError, naming the problem, when the runs differ in a setting or a checkpoint file, a scene
+    is in two runs, a scene's rows are not exactly its official pairs, or (unless ``allow_partial``)
+    a scene of the split is in no run."""
     runs = [Path(d) for d in run_dirs]
     if not runs:
         raise ValueError("no runs to merge")
@@ -116,16 +134,26 @@ def merge_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_parti
             e = sorted(extra)[0]
             raise ValueError(f"{len(extra)} rows at num_corr {k} are not official pairs of {split} "
                              f"(first: {e.scene} {e.i}-{e.j})")
+    return SceneRuns(first, used, per_setting, owner, checkpoints, missing, want["identity"])
+
+
+def merge_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_partial: bool = False) -> dict:
+    """results.json content over the scenes of ``run_dirs`` (:func:`load_scene_runs`, whose
+    ValueErrors it raises), as one run of the official lists of ``<benchmark_root>/<split>`` would
+    give it."""
+    runs = load_scene_runs(split, benchmark_root, run_dirs, allow_partial)
+    first, owner, checkpoints = runs.first, runs.owner, runs.checkpoints
+    scenes = list(dict.fromkeys(r.scene for r in runs.records))
     merged = {k: first.get(k) for k in SAME_FIELDS}
     merged.update({
         "benchmark_root": str(benchmark_root),
-        "merged_runs": {s: str(owner[s]) for s in scenes_of_split if s in owner},
-        "checkpoint_per_scene": {s: checkpoints[s][0] for s in scenes_of_split if s in owner},
+        "merged_runs": {s: str(owner[s]) for s in scenes},
+        "checkpoint_per_scene": {s: checkpoints[s][0] for s in scenes},
         "checkpoint_sha256": {Path(p).name: sha for p, sha in checkpoints.values()},
-        "scenes_missing": missing,
-        "n_pairs_all": len(used),
-        "per_num_corr": {k: summarise(v) for k, v in per_setting.items()},
-        "timing_s_per_pair": pair_timing(method, per_setting),
-        "identity": {"settings": want["identity"]},
+        "scenes_missing": runs.missing,
+        "n_pairs_all": len(runs.records),
+        "per_num_corr": {k: summarise(v) for k, v in runs.rows.items()},
+        "timing_s_per_pair": pair_timing(first["method"], runs.rows),
+        "identity": {"settings": runs.identity},
     })
     return merged

@@ -223,6 +223,62 @@ def test_orientation_dependence_turns_both_clouds_alike(tiny_setup, tmp_path, ca
                   "--checkpoint", str(ckpt), "--out", str(out)])
 
 
+def test_frame_accuracy_failure_split_by_hand():
+    """failure_split on hand-made pairs of a turned run: the frame hypotheses are the octahedral
+    group (both frames the identity), the run's motion M a turn of 40 deg about x."""
+    import numpy as np
+
+    from scipy.spatial.transform import Rotation
+
+    from rgm_scene.report import PairRow
+    from rgm_scene.rotation_groups import rotation_group
+
+    def axis_angle_matrix(axis, angle):
+        return Rotation.from_rotvec(axis * angle).as_matrix()
+    mod = load_script("frame_accuracy")
+    M = np.eye(4)
+    M[:3, :3] = axis_angle_matrix(np.array([1.0, 0, 0]), np.radians(40))
+    quarter = rotation_group(24)[5]                        # some 90 or 180 deg turn
+    R_far = axis_angle_matrix(np.array([0, 0, 1.0]), np.radians(45))   # 45 deg from every hypothesis
+    gts = [np.eye(3), np.eye(3), np.eye(3), np.eye(3), R_far, np.eye(3)]
+
+    class Rec:
+        def __init__(self, k, R):
+            self.scene, self.i, self.j = "s", 0, k + 2
+            self.transform = np.eye(4)
+            self.transform[:3, :3] = R
+    records = [Rec(k, R) for k, R in enumerate(gts)]
+    motions = {(r.scene, r.i, r.j): M for r in records}
+
+    def row(k, success, R_est_turned, rr="counted"):
+        T = None
+        if R_est_turned is not None:
+            T = np.eye(4)
+            T[:3, :3] = R_est_turned
+            T = T.ravel().tolist()
+        return PairRow("s", 0, k + 2, "rgm", 0.7, 100, 0.0, 0, rr, success, transform=T)
+    turned = M[:3, :3]
+    rows = [row(0, True, turned),                   # registered at the right turn
+            row(1, False, turned @ quarter),        # a wrong hypothesis kept
+            row(2, False, turned @ axis_angle_matrix(np.array([0, 1.0, 0]), np.radians(30))),   # off every start
+            row(3, False, None),                    # no estimate
+            row(4, False, turned),                  # no start near its truth (R_far)
+            row(5, False, turned @ quarter, rr="adjacent")]   # not counted
+    turns = [rotation_group(24)] * len(records)
+    starts = mod.search_starts(turns, records, motions)
+    assert all(s.shape == (25, 3, 3) for s in starts) and np.allclose(starts[0][-1], turned.T)
+    truth = [r.transform[:3, :3] for r in records]
+    f = mod.failure_split(mod.hypothesis_errors(starts, truth),
+                          mod.hypothesis_errors(starts, mod.estimate_rotations(rows, records, motions)), rows, 10.0)
+    assert f["near"] == {"pairs": 4, "rr": 25.0} and f["far"] == {"pairs": 1, "rr": 0.0}
+    assert (f["wrong_turn"], f["right_turn"]) == (1, 2)
+    # the pair as given (the turned problem's identity) kept is a wrong turn too
+    rows[2] = row(2, False, np.eye(3))
+    f = mod.failure_split(mod.hypothesis_errors(starts, truth),
+                          mod.hypothesis_errors(starts, mod.estimate_rotations(rows, records, motions)), rows, 10.0)
+    assert (f["wrong_turn"], f["right_turn"]) == (2, 1)
+
+
 def test_frame_accuracy_finds_each_views_true_turn(tmp_path, capsys):
     """benchmarks/frame_accuracy.py on hand-made views of one room corner, each in its own random
     frame: the best of the 24 frame hypotheses is within a few degrees of every pair's gt rotation,

@@ -123,3 +123,34 @@ def test_scene_by_scene_script_keeps_each_scene_and_skips_kept_ones(runs, two_fo
     assert again.stdout.count("skipped") == 2 and "->" not in again.stdout
     bad = subprocess.run([str(script), "3DMatch", str(tmp_path)], env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "usage" in bad.stderr
+
+
+def test_frame_accuracy_splits_the_runs_counted_pairs(runs, capsys):
+    """benchmarks/frame_accuracy.py --runs reads the records merge_scene_runs reads: its two parts
+    hold every counted pair of the merged summary, with the same successes."""
+    import re
+
+    from benchmark_scripts import load_script
+
+    root, scene_runs, plain, _ = runs
+    mod = load_script("frame_accuracy")
+    args = ["--benchmark-root", str(root), "--fragments-root", str(root), "--split", "3DMatch",
+            "--runs", str(scene_runs["scene-a"]), str(scene_runs["scene-b"])]
+    with pytest.raises(SystemExit):
+        mod.main(args)   # the runs hold two num_corr settings
+    assert "--num-corr: choose one of the runs' settings 50, 100" in capsys.readouterr().err
+    assert mod.main(args + ["--num-corr", "100"]) == 0
+    got = re.search(r"within 10 deg: (\d+) pairs, RR ([\d.]+|nan) %; none: (\d+) pairs, RR ([\d.]+|nan) %\. "
+                    r"Failures with such a start: (\d+) kept a wrong turn, (\d+) lost at the right turn",
+                    capsys.readouterr().out)
+    assert got, "no failure split printed"
+    near, far = int(got[1]), int(got[3])
+    summary = plain["per_num_corr"]["100"]
+    assert near + far == summary["n_pairs"]
+    rr = lambda n, s: 0.0 if n == 0 else n * float(s) / 100.0   # noqa: E731
+    successes = rr(near, got[2]) + rr(far, got[4])
+    assert successes == pytest.approx(summary["RR_pair_averaged"] * summary["n_pairs"])
+    assert int(got[5]) + int(got[6]) == round(near - rr(near, got[2]))
+    with pytest.raises(SystemExit):
+        mod.main(args + ["--num-corr", "100", "--every", "2"])
+    assert "leave --every at 1" in capsys.readouterr().err

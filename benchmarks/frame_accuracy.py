@@ -66,19 +66,21 @@ def failure_split(truth_err: np.ndarray, est_err: np.ndarray, rows, near: float)
     degrees of the truth (truth_err (P, S) degrees from each pair's S starts): pairs and RR % in
     each part; the failures among those with one, "wrong_turn" where the estimate lies within
     ``near`` of a start that is ``near`` or more from the truth (est_err (P, S) degrees, NaN rows
-    where a pair has no estimate), "right_turn" otherwise."""
+    where a pair has no estimate), "right_turn" otherwise; "wrong_given": the wrong turns whose
+    start was the last, the pair as given."""
     counted = np.array([r.rr == "counted" for r in rows])
     success = np.array([bool(r.success) for r in rows])
     good = truth_err.min(axis=1) < near
     with np.errstate(invalid="ignore"):
-        wrong = ((est_err < near) & (truth_err >= near)).any(axis=1)
+        wrong_at = (est_err < near) & (truth_err >= near)
+    wrong = wrong_at.any(axis=1)
 
     def part(mask):
         n = int((mask & counted).sum())
         return {"pairs": n, "rr": 100.0 * (success & mask & counted).sum() / n if n else float("nan")}
     lost = counted & good & ~success
     return {"near": part(good), "far": part(~good), "wrong_turn": int((lost & wrong).sum()),
-            "right_turn": int((lost & ~wrong).sum())}
+            "right_turn": int((lost & ~wrong).sum()), "wrong_given": int((lost & wrong_at[:, -1]).sum())}
 
 
 def search_starts(turns: list, records, motions: dict) -> list:
@@ -153,7 +155,8 @@ def main(argv=None) -> int:
         print(f"{first['method']}, tau {first['tau']}, num_corr {num_corr}, rotate {first.get('rotate')}, counted "
               f"pairs: a start within {a.near:g} deg: {f['near']['pairs']} pairs, RR {f['near']['rr']:.1f} %; "
               f"none: {f['far']['pairs']} pairs, RR {f['far']['rr']:.1f} %. Failures with such a start: "
-              f"{f['wrong_turn']} kept a wrong turn, {f['right_turn']} lost at the right turn")
+              f"{f['wrong_turn']} kept a wrong turn ({f['wrong_given']} of them the pair as given), "
+              f"{f['right_turn']} lost at the right turn")
     return 0
 
 

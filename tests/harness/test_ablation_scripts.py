@@ -271,12 +271,12 @@ def test_frame_accuracy_failure_split_by_hand():
     f = mod.failure_split(mod.hypothesis_errors(starts, truth),
                           mod.hypothesis_errors(starts, mod.estimate_rotations(rows, records, motions)), rows, 10.0)
     assert f["near"] == {"pairs": 4, "rr": 25.0} and f["far"] == {"pairs": 1, "rr": 0.0}
-    assert (f["wrong_turn"], f["right_turn"]) == (1, 2)
+    assert (f["wrong_turn"], f["right_turn"], f["wrong_given"]) == (1, 2, 0)
     # the pair as given (the turned problem's identity) kept is a wrong turn too
     rows[2] = row(2, False, np.eye(3))
     f = mod.failure_split(mod.hypothesis_errors(starts, truth),
                           mod.hypothesis_errors(starts, mod.estimate_rotations(rows, records, motions)), rows, 10.0)
-    assert (f["wrong_turn"], f["right_turn"]) == (2, 1)
+    assert (f["wrong_turn"], f["right_turn"], f["wrong_given"]) == (2, 1, 1)
 
 
 def test_frame_accuracy_finds_each_views_true_turn(tmp_path, capsys):

@@ -141,7 +141,8 @@ def test_frame_accuracy_splits_the_runs_counted_pairs(runs, capsys):
     assert "--num-corr: choose one of the runs' settings 50, 100" in capsys.readouterr().err
     assert mod.main(args + ["--num-corr", "100"]) == 0
     got = re.search(r"within 10 deg: (\d+) pairs, RR ([\d.]+|nan) %; none: (\d+) pairs, RR ([\d.]+|nan) %\. "
-                    r"Failures with such a start: (\d+) kept a wrong turn, (\d+) lost at the right turn",
+                    r"Failures with such a start: (\d+) kept a wrong turn \((\d+) of them the pair as given\), "
+                    r"(\d+) lost at the right turn",
                     capsys.readouterr().out)
     assert got, "no failure split printed"
     near, far = int(got[1]), int(got[3])
@@ -150,7 +151,7 @@ def test_frame_accuracy_splits_the_runs_counted_pairs(runs, capsys):
     rr = lambda n, s: 0.0 if n == 0 else n * float(s) / 100.0   # noqa: E731
     successes = rr(near, got[2]) + rr(far, got[4])
     assert successes == pytest.approx(summary["RR_pair_averaged"] * summary["n_pairs"])
-    assert int(got[5]) + int(got[6]) == round(near - rr(near, got[2]))
+    assert int(got[5]) + int(got[7]) == round(near - rr(near, got[2])) and int(got[6]) <= int(got[5])
     with pytest.raises(SystemExit):
         mod.main(args + ["--num-corr", "100", "--every", "2"])
     assert "leave --every at 1" in capsys.readouterr().err

@@ -55,12 +55,6 @@ def hypothesis_errors(turns: list, rotations) -> np.ndarray:
                      for hs, R in zip(turns, rotations)])
 
 
-def best_errors(records, fragments_root, voxel: float, radius: float, angle: float) -> np.ndarray:
-    """(P,) degrees from each record's gt rotation to the nearest of its 24 frame hypotheses."""
-    turns = pair_turns(records, fragments_root, voxel, radius, angle)
-    return hypothesis_errors(turns, [r.transform[:3, :3] for r in records]).min(axis=1)
-
-
 def failure_split(truth_err: np.ndarray, est_err: np.ndarray, rows, near: float) -> dict:
     """The counted pairs of ``rows`` (a PairRow per pair) by whether a start lies within ``near``
     degrees of the truth (truth_err (P, S) degrees from each pair's S starts): pairs and RR % in
@@ -115,9 +109,14 @@ def main(argv=None) -> int:
     ap.add_argument("--angle", type=float, default=10.0, help="degrees (matching.frame_angle_deg)")
     ap.add_argument("--runs", nargs="+", metavar="DIR",
                     help="record folders of a search run (results.json, pairs.jsonl): split its failures (docstring)")
-    ap.add_argument("--num-corr", default=None, help="the runs' num_corr setting to read (default: their only one)")
-    ap.add_argument("--near", type=float, default=10.0, help="degrees: a hypothesis this close is the right turn")
+    ap.add_argument("--num-corr", default=None,
+                    help="with --runs: the num_corr setting to read (default: their only one)")
+    ap.add_argument("--near", type=float, default=None,
+                    help="with --runs: degrees within which a start is the right turn (default 10)")
     a = ap.parse_args(argv)
+    if not a.runs and (a.num_corr is not None or a.near is not None):
+        ap.error("--num-corr and --near apply to --runs only")
+    a.near = 10.0 if a.near is None else a.near
     if a.every < 1 or not (a.voxel > 0 and a.normal_radius > 0 and 0 < a.angle < 45 and 0 < a.near < 180):
         ap.error("--every must be >= 1, --voxel and --normal-radius > 0, --angle in (0, 45), --near in (0, 180)")
     if a.runs and a.every != 1:
@@ -140,8 +139,8 @@ def main(argv=None) -> int:
     if not records:
         ap.error(f"no pairs in every {a.every}th pair of {a.split}")
     turns = pair_turns(records, a.fragments_root, a.voxel, a.normal_radius, a.angle)
-    truth_err = hypothesis_errors(turns, [r.transform[:3, :3] for r in records])
-    err = truth_err.min(axis=1)
+    truths = [r.transform[:3, :3] for r in records]
+    err = hypothesis_errors(turns, truths).min(axis=1)
     print(f"{a.split}: {len(err)} pairs, normal radius {a.normal_radius:g} m, angle {a.angle:g} deg: "
           + ", ".join(f"{100.0 * (err < t).mean():.1f} % within {t} deg" for t in THRESHOLDS_DEG)
           + f"; median {np.median(err):.2f} deg")
@@ -149,7 +148,7 @@ def main(argv=None) -> int:
         rows, first = runs.rows[num_corr], runs.first
         motions = target_motions(first.get("rotate"), a.fragments_root, records, first.get("rotate_about") or "so3")
         starts = search_starts(turns, records, motions)
-        start_err = hypothesis_errors(starts, [r.transform[:3, :3] for r in records])
+        start_err = hypothesis_errors(starts, truths)
         est_err = hypothesis_errors(starts, estimate_rotations(rows, records, motions))
         f = failure_split(start_err, est_err, rows, a.near)
         print(f"{first['method']}, tau {first['tau']}, num_corr {num_corr}, rotate {first.get('rotate')}, counted "

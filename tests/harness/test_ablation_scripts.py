@@ -293,7 +293,8 @@ def test_frame_accuracy_finds_each_views_true_turn(tmp_path, capsys):
     mod = load_script("frame_accuracy")
     make_3dmatch_root(tmp_path, n_fragments=4)
     records = load_benchmark(tmp_path, "3DMatch")
-    err = mod.best_errors(records, tmp_path, 0.05, 0.25, 10.0)
+    err = mod.hypothesis_errors(mod.pair_turns(records, tmp_path, 0.05, 0.25, 10.0),
+                                [r.transform[:3, :3] for r in records]).min(axis=1)
     assert len(err) == len(records) and err.max() < 5.0
     r = records[0]
     src, tgt = (voxelize(load_fragment(fragment_path(tmp_path, r.scene, k)), 0.05) for k in (r.j, r.i))
@@ -302,3 +303,7 @@ def test_frame_accuracy_finds_each_views_true_turn(tmp_path, capsys):
     assert mod.main(["--benchmark-root", str(tmp_path), "--fragments-root", str(tmp_path), "--split", "3DMatch"]) == 0
     printed = capsys.readouterr().out
     assert f"3DMatch: {len(records)} pairs" in printed and "100.0 % within 5 deg" in printed
+    with pytest.raises(SystemExit):
+        mod.main(["--benchmark-root", str(tmp_path), "--fragments-root", str(tmp_path), "--split", "3DMatch",
+                  "--near", "5"])
+    assert "apply to --runs only" in capsys.readouterr().err

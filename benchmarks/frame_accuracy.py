@@ -77,25 +77,23 @@ def failure_split(truth_err: np.ndarray, est_err: np.ndarray, rows, near: float)
             "right_turn": int((lost & ~wrong).sum()), "wrong_given": int((lost & wrong_at[:, -1]).sum())}
 
 
-def search_starts(turns: list, records, motions: dict) -> list:
+def run_turns(records, motions: dict) -> list:
+    """Each record's turn (3, 3) in the run: its motion's rotation, the identity without one."""
+    return [motions.get((r.scene, r.i, r.j), np.eye(4))[:3, :3] for r in records]
+
+
+def search_starts(turns: list, given: list) -> list:
     """Each pair's starts of the search in the unturned problem (25, 3, 3): its 24 frame
-    hypotheses, then the pair as the run gave it (M^T for the run's motion M, the identity without)."""
-    return [np.concatenate([hs, motions.get((r.scene, r.i, r.j), np.eye(4))[:3, :3].T[None]])
-            for hs, r in zip(turns, records)]
+    hypotheses, then the pair as the run gave it (R^T for the run's turn R (3, 3), ``given``)."""
+    return [np.concatenate([hs, R.T[None]]) for hs, R in zip(turns, given)]
 
 
-def estimate_rotations(rows, records, motions: dict) -> list:
-    """Each row's estimated rotation (3, 3) in the unturned problem (the run's motion M undone:
-    M^T R_est), NaN where the row has no estimate."""
-    out = []
-    for row, r in zip(rows, records):
-        if row.transform is None:
-            out.append(np.full((3, 3), np.nan))
-            continue
-        R = np.asarray(row.transform, np.float64).reshape(4, 4)[:3, :3]
-        M = motions.get((r.scene, r.i, r.j), np.eye(4))
-        out.append(M[:3, :3].T @ R)
-    return out
+def estimate_rotations(rows, given: list) -> list:
+    """Each row's estimated rotation (3, 3) in the unturned problem (the run's turn R undone:
+    R^T R_est), NaN where the row has no estimate."""
+    return [np.full((3, 3), np.nan) if row.transform is None
+            else R.T @ np.asarray(row.transform, np.float64).reshape(4, 4)[:3, :3]
+            for row, R in zip(rows, given)]
 
 
 def main(argv=None) -> int:
@@ -147,9 +145,10 @@ def main(argv=None) -> int:
     if runs is not None:
         rows, first = runs.rows[num_corr], runs.first
         motions = target_motions(first.get("rotate"), a.fragments_root, records, first.get("rotate_about") or "so3")
-        starts = search_starts(turns, records, motions)
+        given = run_turns(records, motions)
+        starts = search_starts(turns, given)
         start_err = hypothesis_errors(starts, truths)
-        est_err = hypothesis_errors(starts, estimate_rotations(rows, records, motions))
+        est_err = hypothesis_errors(starts, estimate_rotations(rows, given))
         f = failure_split(start_err, est_err, rows, a.near)
         print(f"{first['method']}, tau {first['tau']}, num_corr {num_corr}, rotate {first.get('rotate')}, counted "
               f"pairs: a start within {a.near:g} deg: {f['near']['pairs']} pairs, RR {f['near']['rr']:.1f} %; "

@@ -96,6 +96,17 @@ def estimate_rotations(rows, given: list) -> list:
             for row, R in zip(rows, given)]
 
 
+def split_run(turns: list, records, rows, motions: dict, near: float) -> dict:
+    """failure_split of a run: each record's frame hypotheses ``turns`` (24, 3, 3) and the pair as
+    the run gave it (its turn from ``motions``) as the starts, scored against the records' truths
+    and the rows' estimates, ``near`` degrees."""
+    given = run_turns(records, motions)
+    starts = search_starts(turns, given)
+    truths = [r.transform[:3, :3] for r in records]
+    return failure_split(hypothesis_errors(starts, truths),
+                         hypothesis_errors(starts, estimate_rotations(rows, given)), rows, near)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--benchmark-root", required=True)
@@ -145,11 +156,7 @@ def main(argv=None) -> int:
     if runs is not None:
         rows, first = runs.rows[num_corr], runs.first
         motions = target_motions(first.get("rotate"), a.fragments_root, records, first.get("rotate_about") or "so3")
-        given = run_turns(records, motions)
-        starts = search_starts(turns, given)
-        start_err = hypothesis_errors(starts, truths)
-        est_err = hypothesis_errors(starts, estimate_rotations(rows, given))
-        f = failure_split(start_err, est_err, rows, a.near)
+        f = split_run(turns, records, rows, motions, a.near)
         print(f"{first['method']}, tau {first['tau']}, num_corr {num_corr}, rotate {first.get('rotate')}, counted "
               f"pairs: a start within {a.near:g} deg: {f['near']['pairs']} pairs, RR {f['near']['rr']:.1f} %; "
               f"none: {f['far']['pairs']} pairs, RR {f['far']['rr']:.1f} %. Failures with such a start: "

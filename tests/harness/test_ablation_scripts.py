@@ -268,15 +268,12 @@ def test_frame_accuracy_failure_split_by_hand():
     given = mod.run_turns(records, motions)
     starts = mod.search_starts(turns, given)
     assert all(s.shape == (25, 3, 3) for s in starts) and np.allclose(starts[0][-1], turned.T)
-    truth = [r.transform[:3, :3] for r in records]
-    f = mod.failure_split(mod.hypothesis_errors(starts, truth),
-                          mod.hypothesis_errors(starts, mod.estimate_rotations(rows, given)), rows, 10.0)
+    f = mod.split_run(turns, records, rows, motions, 10.0)
     assert f["near"] == {"pairs": 4, "rr": 25.0} and f["far"] == {"pairs": 1, "rr": 0.0}
     assert (f["wrong_turn"], f["right_turn"], f["wrong_given"]) == (1, 2, 0)
     # the pair as given (the turned problem's identity) kept is a wrong turn too
     rows[2] = row(2, False, np.eye(3))
-    f = mod.failure_split(mod.hypothesis_errors(starts, truth),
-                          mod.hypothesis_errors(starts, mod.estimate_rotations(rows, given)), rows, 10.0)
+    f = mod.split_run(turns, records, rows, motions, 10.0)
     assert (f["wrong_turn"], f["right_turn"], f["wrong_given"]) == (2, 1, 1)
 
 

@@ -17,6 +17,7 @@ from typing import Dict, List, Sequence
 from rgm_scene.benchmark.context import benchmark_records, read_rows, rows_at
 from rgm_scene.benchmark.run import pair_timing
 from rgm_scene.data.threedmatch import PairRecord
+from rgm_scene.protocol import split_method
 from rgm_scene.report import PairRow, RowKey, summarise
 
 # results.json fields that must be equal in every merged run (the rest is timing, paths, counts)
@@ -52,6 +53,12 @@ def _scene_checkpoints(res: dict, scenes) -> Dict[str, List[str]]:
     return {s: [res.get("checkpoint"), (res.get("identity") or {}).get("checkpoint_sha256")] for s in scenes}
 
 
+def uses_checkpoint(method: str) -> bool:
+    """Whether a run of ``method`` (a METHODS label, maybe with an estimator suffix) loads a network
+    checkpoint: the RGM methods do, the FPFH ones do not."""
+    return split_method(method)[0] == "rgm"
+
+
 @dataclass
 class SceneRuns:
     """Several runs' rows of one split, checked (:func:`load_scene_runs`). first: the first run's
@@ -71,8 +78,8 @@ class SceneRuns:
 def load_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_partial: bool = False) -> SceneRuns:
     """The rows of ``run_dirs`` (each a folder with results.json and pairs.jsonl of an
     ``rgm-benchmark`` run of ``split``) over the official lists of ``<benchmark_root>/<split>``.
-    ValueError, naming the problem, when the runs differ in a setting or a checkpoint file, a scene
-    is in two runs, a scene's rows are not exactly its official pairs, or (unless ``allow_partial``)
+    ValueError, naming the problem, when the runs differ in a setting or (an RGM method) a checkpoint
+    file or an RGM run records no checkpoint digest, a scene is in two runs, a scene's rows are not exactly its official pairs, or (unless ``allow_partial``)
     a scene of the split is in no run."""
     runs = [Path(d) for d in run_dirs]
     if not runs:
@@ -114,7 +121,8 @@ def load_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_partia
         checkpoints.update(_scene_checkpoints(res, scenes))
         rows.update(run_rows)
     digests: Dict[str, str] = {}
-    for s, (path, sha) in checkpoints.items():
+    # FPFH runs load no checkpoint: their rows depend on the settings compared above alone
+    for s, (path, sha) in checkpoints.items() if uses_checkpoint(first["method"]) else ():
         if sha is None:
             raise ValueError(f"the run of scene {s} ({owner[s]}) records no checkpoint digest")
         name = Path(path).name if path else None
@@ -149,7 +157,7 @@ def merge_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_parti
         "benchmark_root": str(benchmark_root),
         "merged_runs": {s: str(owner[s]) for s in scenes},
         "checkpoint_per_scene": {s: checkpoints[s][0] for s in scenes},
-        "checkpoint_sha256": {Path(p).name: sha for p, sha in checkpoints.values()},
+        "checkpoint_sha256": {Path(p).name: sha for p, sha in checkpoints.values() if p is not None},
         "scenes_missing": runs.missing,
         "n_pairs_all": len(runs.records),
         "per_num_corr": {k: summarise(v) for k, v in runs.rows.items()},

@@ -53,6 +53,30 @@ def test_merged_scene_runs_equal_one_run_of_every_scene(runs):
     assert alone["per_num_corr"]["50"]["per_scene"] == plain["per_num_corr"]["50"]["per_scene"]
 
 
+def test_fpfh_scene_runs_merge_without_a_checkpoint(runs):
+    """FPFH loads no checkpoint: its one-scene runs merge to the plain FPFH run of both scenes, and
+    a run at another voxel is refused (the voxel is part of the rows' identity)."""
+    from rgm_scene.config import Config
+
+    root, _, _, tmp = runs
+    fpfh = lambda lists, out, cfg=None: run_benchmark(BenchmarkRequest(   # noqa: E731
+        "3DMatch", lists, tmp / out, method="fpfh", device="cpu", progress=False, fragments_root=root, cfg=cfg))
+    plain = fpfh(root, "fpfh_plain")
+    assert plain["checkpoint"] is None
+    for scene in ("scene-a", "scene-b"):
+        fpfh(tmp / "lists" / scene, f"fpfh_{scene}")
+    merged = merge_scene_runs("3DMatch", root, [tmp / "fpfh_scene-b", tmp / "fpfh_scene-a"])
+    assert merged["method"] == "fpfh" and merged["checkpoint_sha256"] == {}
+    assert merged["checkpoint_per_scene"] == {"scene-a": None, "scene-b": None}
+    for key in COMPARED:
+        assert merged["per_num_corr"]["all"][key] == plain["per_num_corr"]["all"][key], key
+    coarse = Config()
+    coarse.data.voxel_size = 2 * coarse.data.voxel_size
+    fpfh(tmp / "lists" / "scene-b", "fpfh_coarse_b", coarse)
+    with pytest.raises(ValueError, match="differs from .* in identity"):
+        merge_scene_runs("3DMatch", root, [tmp / "fpfh_scene-a", tmp / "fpfh_coarse_b"])
+
+
 def test_missing_scene_is_refused_unless_partial_and_then_named(runs):
     root, scene_runs, plain, _ = runs
     with pytest.raises(ValueError, match="1 of 2 scenes of 3DMatch are in no run: scene-b"):

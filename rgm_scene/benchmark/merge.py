@@ -78,9 +78,10 @@ class SceneRuns:
 def load_scene_runs(split: str, benchmark_root, run_dirs: Sequence, allow_partial: bool = False) -> SceneRuns:
     """The rows of ``run_dirs`` (each a folder with results.json and pairs.jsonl of an
     ``rgm-benchmark`` run of ``split``) over the official lists of ``<benchmark_root>/<split>``.
-    ValueError, naming the problem, when the runs differ in a setting or (an RGM method) a checkpoint
-    file or an RGM run records no checkpoint digest, a scene is in two runs, a scene's rows are not exactly its official pairs, or (unless ``allow_partial``)
-    a scene of the split is in no run."""
+    ValueError, naming the problem, when the runs differ in a setting, an RGM run records no
+    checkpoint digest or two differ in one checkpoint file, a scene is in two runs, a scene's rows
+    are not exactly its official pairs, or (unless ``allow_partial``) a scene of the split is in
+    no run."""
     runs = [Path(d) for d in run_dirs]
     if not runs:
         raise ValueError("no runs to merge")

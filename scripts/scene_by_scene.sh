@@ -12,6 +12,9 @@
 #       data/runs/scenes_lo --fragments-root <test> --checkpoint-per-scene rgm_scene/checkpoints/real_fold_A.pt \
 #       rgm_scene/checkpoints/real_fold_B.pt --num-corr 5000 --num-workers 0 --no-progress --rotate 0 \
 #       --rotation-hypotheses 24 --rotation-frame manhattan --moved-cloud tgt
+# or the FPFH baseline at the literature's 0.025 m (the default config's voxel):
+#   scripts/scene_by_scene.sh 3DMatch <configs/benchmarks> benchmarks/records/fpfh_voxel0.025/3DMatch \
+#       data/runs/fpfh_3dm --fragments-root <test> --method fpfh --no-progress
 set -euo pipefail
 if [ $# -lt 4 ]; then
   echo "usage: $0 SPLIT BENCHMARK_ROOT RECORDS WORK [rgm-benchmark arguments...]" >&2

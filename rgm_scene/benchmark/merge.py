@@ -46,7 +46,10 @@ def _settings(res: dict) -> dict:
 
 
 def _scene_checkpoints(res: dict, scenes) -> Dict[str, List[str]]:
-    """{scene: [checkpoint path, sha256]} for the scenes a run scored."""
+    """{scene: [checkpoint path, sha256]} for the scenes a run scored ([None, None] for an FPFH
+    run, which reads no checkpoint: runs made before results.json said so named the CLI's default)."""
+    if not uses_checkpoint(res["method"]):
+        return {s: [None, None] for s in scenes}
     if res.get("checkpoint_per_scene"):
         shas = res.get("checkpoint_sha256") or {}
         return {s: [res["checkpoint_per_scene"][s], shas.get(res["checkpoint_per_scene"][s])] for s in scenes}

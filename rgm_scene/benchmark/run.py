@@ -381,7 +381,8 @@ def _run_locked(req: BenchmarkRequest, records, motions, seen_scenes, checkpoint
         per_setting = fpfh_rows(run)
     if rank != 0:
         return None
-    results = _results(req.split, method, tau, req.checkpoint, run, per_setting)
+    # an FPFH run reads no checkpoint: it names none, whatever --checkpoint defaulted to
+    results = _results(req.split, method, tau, req.checkpoint if req.rgm else None, run, per_setting)
     results["every"] = req.every
     results["rotate"] = req.rotate
     results["rotate_about"] = None if req.rotate is None else req.rotate_about

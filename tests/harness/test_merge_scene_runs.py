@@ -53,16 +53,21 @@ def test_merged_scene_runs_equal_one_run_of_every_scene(runs):
     assert alone["per_num_corr"]["50"]["per_scene"] == plain["per_num_corr"]["50"]["per_scene"]
 
 
-def test_fpfh_scene_runs_merge_without_a_checkpoint(runs):
+def test_fpfh_scene_runs_merge_without_a_checkpoint(runs, two_folds):
     """FPFH loads no checkpoint: its one-scene runs merge to the plain FPFH run of both scenes, and
     a run at another voxel is refused (the voxel is part of the rows' identity)."""
     from rgm_scene.config import Config
 
     root, _, _, tmp = runs
+    ckpt = two_folds[0]
     fpfh = lambda lists, out, cfg=None: run_benchmark(BenchmarkRequest(   # noqa: E731
         "3DMatch", lists, tmp / out, method="fpfh", device="cpu", progress=False, fragments_root=root, cfg=cfg))
     plain = fpfh(root, "fpfh_plain")
     assert plain["checkpoint"] is None
+    # the CLI always passes --checkpoint's default; an FPFH run reads it not, so names it not
+    named = run_benchmark(BenchmarkRequest("3DMatch", root, tmp / "fpfh_named", method="fpfh", checkpoint=ckpt,
+                                           device="cpu", progress=False, fragments_root=root))
+    assert named["checkpoint"] is None
     for scene in ("scene-a", "scene-b"):
         fpfh(tmp / "lists" / scene, f"fpfh_{scene}")
     merged = merge_scene_runs("3DMatch", root, [tmp / "fpfh_scene-b", tmp / "fpfh_scene-a"])

@@ -14,7 +14,7 @@ from typing import Callable, NoReturn
 
 from rgm_scene.logs import command_logging, level_of
 from rgm_scene.paths import default_checkpoint, default_synth_root
-from rgm_scene.protocol import ESTIMATOR_SUFFIX, METHODS, ROTATE_ABOUT, SPLITS, split_method
+from rgm_scene.protocol import ESTIMATOR_SUFFIX, METHODS, ROTATE_ABOUT, SPLITS, uses_checkpoint
 from rgm_scene.rotation_groups import GROUP_ORDERS, MOVED_CLOUDS, ROTATION_FRAMES
 
 DEFAULT_CHECKPOINT = str(default_checkpoint())
@@ -274,18 +274,18 @@ def benchmark_main(argv=None):
     if a.checkpoint_per_scene is not None:
         if a.checkpoint != DEFAULT_CHECKPOINT:
             p.error("argument --checkpoint-per-scene: not with --checkpoint (it names the checkpoints)")
-        if split_method(a.method)[0] != "rgm":
+        if not uses_checkpoint(a.method):
             p.error(f"argument --checkpoint-per-scene: method {a.method} runs no network")
         if a.allow_seen_scenes:
             p.error("argument --checkpoint-per-scene: not with --allow-seen-scenes (it scores held-out scenes only)")
         for ck in a.checkpoint_per_scene:
             if not Path(ck).is_file():
                 p.error(f"argument --checkpoint-per-scene: file not found: {ck}")
-    elif split_method(a.method)[0] == "rgm" and not Path(a.checkpoint).is_file():
+    elif uses_checkpoint(a.method) and not Path(a.checkpoint).is_file():
         p.error(f"argument --checkpoint: file not found: {a.checkpoint}")
     _device(p, a.device)
     with p.logging_for(a):
-        cfg = _run(p.prog, load_config, a.config, rgm=split_method(a.method)[0] == "rgm") if a.config else None
+        cfg = _run(p.prog, load_config, a.config, rgm=uses_checkpoint(a.method)) if a.config else None
         request = BenchmarkRequest(a.split, root, a.out, method=a.method, checkpoint=a.checkpoint, tau=a.tau,
                                    num_corr=a.num_corr, device=a.device, cfg=cfg, max_pairs=a.max_pairs,
                                    every=a.every,

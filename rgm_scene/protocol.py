@@ -48,6 +48,12 @@ def split_method(method: str):
     return base, refine
 
 
+def uses_checkpoint(method: str) -> bool:
+    """Whether a run of ``method`` (a METHODS label, maybe with an estimator suffix) runs the network
+    and so loads a checkpoint: the RGM methods do, the FPFH ones do not."""
+    return split_method(method)[0] == "rgm"
+
+
 def method_estimator(method: str) -> str:
     """The estimator a method label names: 'rgm-sc2+icp' -> 'sc2', 'rgm' -> 'ransac'."""
     return _parse(method)[2]

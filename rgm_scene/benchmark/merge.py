@@ -17,7 +17,7 @@ from typing import Dict, List, Sequence
 from rgm_scene.benchmark.context import benchmark_records, read_rows, rows_at
 from rgm_scene.benchmark.run import pair_timing
 from rgm_scene.data.threedmatch import PairRecord
-from rgm_scene.protocol import split_method
+from rgm_scene.protocol import uses_checkpoint
 from rgm_scene.report import PairRow, RowKey, summarise
 
 # results.json fields that must be equal in every merged run (the rest is timing, paths, counts)
@@ -54,12 +54,6 @@ def _scene_checkpoints(res: dict, scenes) -> Dict[str, List[str]]:
         shas = res.get("checkpoint_sha256") or {}
         return {s: [res["checkpoint_per_scene"][s], shas.get(res["checkpoint_per_scene"][s])] for s in scenes}
     return {s: [res.get("checkpoint"), (res.get("identity") or {}).get("checkpoint_sha256")] for s in scenes}
-
-
-def uses_checkpoint(method: str) -> bool:
-    """Whether a run of ``method`` (a METHODS label, maybe with an estimator suffix) loads a network
-    checkpoint: the RGM methods do, the FPFH ones do not."""
-    return split_method(method)[0] == "rgm"
 
 
 @dataclass

@@ -37,7 +37,7 @@ from rgm_scene.config import (ESTIMATORS, Config, check_rotation_args, check_tau
 from rgm_scene.data.threedmatch import every_nth
 from rgm_scene.fragment_cache import DEFAULT_MB, FragmentCache
 from rgm_scene.outputs import output_lock
-from rgm_scene.protocol import method_estimator, method_label, split_method
+from rgm_scene.protocol import method_estimator, method_label, split_method, uses_checkpoint
 from rgm_scene.report import SUMMARY_VERSION, summarise, timing_summary, write_est_logs, write_outputs
 from rgm_scene.rotation import (check_rotate_about, check_rotate_seed, rotated_records, target_motions,
                                 write_rotated_benchmark)
@@ -270,7 +270,7 @@ class BenchmarkRequest:
     @property
     def rgm(self) -> bool:
         """Whether the method runs the network (and so needs the checkpoint)."""
-        return split_method(self.method)[0] == "rgm"
+        return uses_checkpoint(self.method)
 
     def validate(self) -> "BenchmarkRequest":
         """Argument checks that must fail before any work starts (ValueError naming the problem);
